@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -248,9 +249,12 @@ async def run_lockstep(
     *,
     scenario: Scenario | None = None,
     inline_sink: bool = False,
+    monitor: Callable[[float, Loop], None] | None = None,
+    monitor_every: int = 800,
 ) -> RunSummary:
     """A dry run in lockstep; see the module docstring. With a scenario, its configuration,
-    setpoint schedule and faults are used (``cfg`` is then ignored)."""
+    setpoint schedule and faults are used (``cfg`` is then ignored). ``monitor(t_s, loop)`` is
+    called every ``monitor_every`` ticks of the run proper (soak and campaign measurements)."""
     if scenario is not None:
         cfg = scenario.config
     if not (duration_s > 0.0 and math.isfinite(duration_s)):
@@ -290,6 +294,7 @@ async def run_lockstep(
         truth_wind_B=world.relative_wind_B,
         dry_run=dry_run_command,
     )
+    injector.loop = loop
     supervisor = loop.supervisor
     loop.set_time_origin(n_warm * dt_ns)
     loop.flush_every = 32
@@ -369,6 +374,8 @@ async def run_lockstep(
                     supervisor.note(t_now, "fault", f"scheduled {what}")
                 injector.step(t_now)
                 await step()
+                if monitor is not None and (k + 1) % monitor_every == 0:
+                    monitor(t_now, loop)
             if supervisor.mode is Mode.ACTIVE:
                 supervisor.request_idle(loop.t_s(clock.now_ns()))
             supervisor.request_disarm(loop.t_s(clock.now_ns()), "end of run")

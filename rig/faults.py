@@ -15,11 +15,22 @@ imu            silent                      the sensor stops answering and stream
 probes         drop | corrupt | stuck |    every probe node (``probe:<name>``: one node);
 probe:<name>   silent | latency            probability or steps as for the IMU
 escs           drop | corrupt | stuck |    every ESC node's telemetry (commands still
-               silent | latency            reach the ESCs)
+               silent | latency            reach the ESCs); ``esc:<index>``: one ESC
+esc:<index>    errors                      the error counter rises ``value`` per status
 bus            bus_off                     the twin side leaves the CAN bus
+loop           overrun                     each tick's command leaves ``value`` ms late
+loop           exception                   the controller raises (a software fault)
+stand          kick                        ``value`` rad/s added to Ω about body x
+                                           (a knock that throws the stand off level)
 =============  ==========================  =============================================
 
-Each fault lasts ``duration_s`` (inf: to the end of the run) and is then undone.
+Each fault lasts ``duration_s`` (inf: to the end of the run) and is then undone (a kick is
+instantaneous).
+
+A lockstep loop runs on the simulated clock, so its compute time is zero: ``loop overrun``
+adds ``value`` ms to the measured compute time of each tick (the simulated timeline itself is
+not moved, so the run stays deterministic) and the supervisor counts the overruns as it would
+on the stand.
 """
 
 from __future__ import annotations
@@ -32,6 +43,12 @@ from rig.errors import CommandRejected
 
 _IMU_KINDS = {"drop", "corrupt", "garbage", "truncate", "stuck", "latency", "disconnect", "silent"}
 _NODE_KINDS = {"drop", "corrupt", "stuck", "silent", "latency"}
+_ESC_KINDS = _NODE_KINDS | {"errors"}
+_LOOP_KINDS = {"overrun", "exception"}
+
+
+class InjectedFault(RuntimeError):
+    """The exception a ``loop exception`` fault raises inside the controller."""
 
 
 @dataclass(slots=True)
@@ -49,6 +66,8 @@ class FaultInjector:
         self.stand = stand
         self._active: list[_Active] = []
         self.log: list[str] = []
+        self.loop: Any = None
+        """The :class:`rig.runtime.Loop` (for ``loop`` faults); set by the dry run."""
 
     def apply(self, t_s: float, device: str, kind: str, value: float, duration_s: float) -> str:
         undo = self._start(device, kind, value)
@@ -75,6 +94,12 @@ class FaultInjector:
             return list(tw.air_nodes)
         if device == "escs":
             return list(tw.esc_nodes)
+        if device.startswith("esc:"):
+            idx = device.partition(":")[2]
+            nodes = [n for n in tw.esc_nodes if str(n.esc_index) == idx]
+            if not nodes:
+                raise CommandRejected(f"fault: no ESC with index {idx!r}; indices are 0..3")
+            return nodes
         name = device.partition(":")[2]
         if name not in self.probe_names:
             raise CommandRejected(
@@ -117,10 +142,20 @@ class FaultInjector:
                 raise CommandRejected(f"fault: bus kinds are bus_off; got {kind!r}")
             tw.bus_off_for(value if value > 0 else 0.5)
             return lambda: None
-        if device in ("probes", "escs") or device.startswith("probe:"):
-            if kind not in _NODE_KINDS:
+        if device == "loop":
+            return self._loop_fault(kind, value)
+        if device == "stand":
+            if kind != "kick":
+                raise CommandRejected(f"fault: stand kinds are kick; got {kind!r}")
+            if not (math.isfinite(value) and abs(value) <= 100.0):
+                raise CommandRejected(f"fault: a kick is at most 100 rad/s, got {value!r}")
+            self.stand.state.omega[0] += value
+            return lambda: None
+        if device in ("probes", "escs") or device.startswith(("probe:", "esc:")):
+            kinds = _ESC_KINDS if device.startswith("esc") else _NODE_KINDS
+            if kind not in kinds:
                 raise CommandRejected(
-                    f"fault: node kinds are {', '.join(sorted(_NODE_KINDS))}; got {kind!r}"
+                    f"fault: {device} kinds are {', '.join(sorted(kinds))}; got {kind!r}"
                 )
             nodes = self._nodes(device)
             if not nodes:
@@ -131,13 +166,14 @@ class FaultInjector:
                 "stuck": "stuck",
                 "silent": "silent",
                 "latency": "latency_steps",
+                "errors": "errors_per_status",
             }[kind]
             olds = [getattr(n.faults, attr) for n in nodes]
             new = (
                 True
                 if kind in ("stuck", "silent")
                 else int(value)
-                if kind == "latency"
+                if kind in ("latency", "errors")
                 else float(value)
             )
             try:
@@ -152,5 +188,35 @@ class FaultInjector:
 
             return undo
         raise CommandRejected(
-            f"fault: unknown device {device!r}; valid: imu, probes, probe:<name>, escs, bus"
+            f"fault: unknown device {device!r}; valid: imu, probes, probe:<name>, escs,"
+            " esc:<index>, bus, loop, stand"
         )
+
+    def _loop_fault(self, kind: str, value: float) -> Any:
+        loop = self.loop
+        if loop is None:
+            raise CommandRejected("fault: loop faults need the dry run's loop")
+        if kind not in _LOOP_KINDS:
+            raise CommandRejected(
+                f"fault: loop kinds are {', '.join(sorted(_LOOP_KINDS))}; got {kind!r}"
+            )
+        if kind == "overrun":
+            if not (math.isfinite(value) and 0.0 < value <= 1000.0):
+                raise CommandRejected(f"fault: overrun is 0..1000 ms, got {value!r}")
+            extra_ns = round(value * 1e6)
+
+            def hook() -> int:
+                return extra_ns
+
+        else:
+
+            def hook() -> int:
+                raise InjectedFault("injected controller fault")
+
+        old = loop.fault_hook
+        loop.fault_hook = hook
+
+        def undo() -> None:
+            loop.fault_hook = old
+
+        return undo

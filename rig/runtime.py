@@ -163,6 +163,31 @@ class LoopStats:
         )
 
 
+_Z3 = (0.0, 0.0, 0.0)
+_Z4 = (0.0, 0.0, 0.0, 0.0)
+
+
+def _failed_output(last: ControlOutput | None) -> ControlOutput:
+    """What a tick whose controller raised reports: no thrust, the last errors known."""
+    nan3 = (math.nan, math.nan, math.nan)
+    return ControlOutput(
+        thrust_N=_Z4,
+        thrust_demand_N=_Z4,
+        saturated=(False, False, False, False),
+        v=_Z3,
+        v_applied=_Z3,
+        delta=_Z3,
+        u=_Z3,
+        e_R=last.e_R if last is not None else nan3,
+        e_Omega_rad_s=last.e_Omega_rad_s if last is not None else nan3,
+        psi=last.psi if last is not None else math.nan,
+        error_angle_rad=last.error_angle_rad if last is not None else math.nan,
+        lemma1_slack_N=math.nan,
+        prop2_slack_N=math.nan,
+        M_aero_ff_Nm=_Z3,
+    )
+
+
 def setpoint_from(axis_angle_deg: tuple[float, ...]) -> Setpoint:
     return Setpoint.hold(InitialCondition(axis_angle_deg=axis_angle_deg).rotation())
 
@@ -231,6 +256,12 @@ class Loop:
         self._last_esc_ns: int | None = None
         self._probe_seen: dict[int, int] = {}
         self._esc_seen: list[int] = [-1, -1, -1, -1]
+        self._esc_last_ns: list[int | None] = [None, None, None, None]
+        self._esc_errors: list[int] = [0, 0, 0, 0]
+        self._esc_error_base: list[int | None] = [None, None, None, None]
+        self.fault_hook: Callable[[], int] | None = None
+        """Fault injection (dry runs): called in each tick before the controller; may raise
+        (a controller fault) or return extra compute time in ns (an overrun)."""
         self._pending_events: list[SupervisorEvent] = []
         self.last_output: ControlOutput | None = None
         self.last_wind: WindEstimate | None = None
@@ -250,6 +281,12 @@ class Loop:
     def on_event(self, ev: SupervisorEvent) -> None:
         """Supervisor callback: queue the event for the sink (it is written this tick)."""
         self._pending_events.append(ev)
+        if ev.kind == "transition" and ev.mode == Mode.ARMED.value:
+            # ESC error counters count from here: what an ESC reported before arming was
+            # seen at preflight and is not a reason to stop later.
+            self._esc_error_base = [
+                None if seen < 0 else self._esc_errors[i] for i, seen in enumerate(self._esc_seen)
+            ]
 
     def set_probe_offsets(self, offsets: ZeroOffsets | None, *, source: str) -> None:
         """Use these zero offsets from the next tick on, and log them."""
@@ -360,36 +397,50 @@ class Loop:
             if e is not None and e.t_ns != self._esc_seen[i]:
                 self._esc_seen[i] = e.t_ns
                 new_esc.append(e)
-                self._last_esc_ns = (
-                    e.t_ns if self._last_esc_ns is None else max(self._last_esc_ns, e.t_ns)
-                )
+                self._esc_last_ns[i] = e.t_ns
+                self._esc_errors[i] = e.error_count
+                if self._esc_error_base[i] is None:
+                    self._esc_error_base[i] = e.error_count
+        # The ESC watchdog looks at the quietest ESC: one silent motor is a lost motor.
+        last = self._esc_last_ns
+        self._last_esc_ns = min(t for t in last if t is not None) if None not in last else None
 
         # Wind estimate and the flow-sensing feed-forward (off while probes are degraded).
+        # An exception here (a bug, a NaN the math refused) must not leave the motors on the
+        # last command: FAILSAFE on this tick, with the error as the reason.
         sup = self.supervisor
         est = None
-        if self.wind is not None:
-            readings = [
-                ProbeReading(p.probe, self.t_s(p.t_ns), p.differential_pressure_Pa)
-                for p in new_probes
-            ]
-            est = self.wind.update(t_s, readings, w_meas)
-            self.last_wind = est
-        use_ff = (
-            self.params.flow_sensing
-            and self.feedforward is not None
-            and est is not None
-            and est.status == "ok"
-            and not sup.degraded
-        )
-        M_ff = (
-            self.feedforward.moment(est.wind_B_m_s)  # type: ignore[union-attr]
-            if use_ff
-            else (0.0, 0.0, 0.0)
-        )
+        extra_ns = 0
+        try:
+            if self.fault_hook is not None:
+                extra_ns = self.fault_hook()
+            if self.wind is not None:
+                readings = [
+                    ProbeReading(p.probe, self.t_s(p.t_ns), p.differential_pressure_Pa)
+                    for p in new_probes
+                ]
+                est = self.wind.update(t_s, readings, w_meas)
+                self.last_wind = est
+            use_ff = (
+                self.params.flow_sensing
+                and self.feedforward is not None
+                and est is not None
+                and est.status == "ok"
+                and not sup.degraded
+            )
+            M_ff = (
+                self.feedforward.moment(est.wind_B_m_s)  # type: ignore[union-attr]
+                if use_ff
+                else (0.0, 0.0, 0.0)
+            )
 
-        out, new_state = control_step(
-            R, omega, self.setpoint, M_ff, self.model, self.params, self.cstate, self.dt
-        )
+            out, new_state = control_step(
+                R, omega, self.setpoint, M_ff, self.model, self.params, self.cstate, self.dt
+            )
+        except Exception as err:  # any controller error stops the motors
+            sup.failsafe(t_s, f"controller error: {type(err).__name__}: {err}")
+            out, new_state = _failed_output(self.last_output), self.cstate
+            use_ff = False
         # The integrator runs only while the controller drives the motors.
         if sup.mode is Mode.ACTIVE:
             self.cstate = new_state
@@ -406,11 +457,12 @@ class Loop:
                 tilt_deg=tilt,
                 rate_rad_s=rate,
                 overruns_in_row=self.stats.overruns_in_row,
+                esc_errors=self._esc_errors_since_arming(),
             ),
         )
         cmd = sup.gate(out.thrust_N)
         self.escs.command(cmd)
-        t_cmd = self.clock.now_ns()
+        t_cmd = self.clock.now_ns() + extra_ns
         self.last_output = out
         self.stats.record(imu, t_start, t_cmd)
 
@@ -517,6 +569,15 @@ class Loop:
             sink.put(LoopStatsMsg.TOPIC, self.stats.message(t_s, sink.dropped), t_ns)
         if seq % self.flush_every == 0:
             sink.flush()
+
+    def _esc_errors_since_arming(self) -> tuple[int, int, int, int]:
+        n, b = self._esc_errors, self._esc_error_base
+        return (
+            n[0] - (b[0] if b[0] is not None else n[0]),
+            n[1] - (b[1] if b[1] is not None else n[1]),
+            n[2] - (b[2] if b[2] is not None else n[2]),
+            n[3] - (b[3] if b[3] is not None else n[3]),
+        )
 
     def no_sample(self) -> None:
         """No IMU sample this tick: the IMU watchdog on the sample's age, and stop at once when

@@ -60,7 +60,12 @@ class FaultStep:
     t_s: float = field(
         metadata={"unit": "s", "doc": "when the fault starts (from release)", "ge": 0.0}
     )
-    device: str = field(metadata={"unit": "", "doc": "imu | probes | escs | probe:<name>"})
+    device: str = field(
+        metadata={
+            "unit": "",
+            "doc": "imu | probes | probe:<name> | escs | esc:<index> | bus | loop | stand",
+        }
+    )
     kind: str = field(metadata={"unit": "", "doc": "fault kind, see docs/faults.md"})
     duration_s: float = field(
         default=math.inf, metadata={"unit": "s", "doc": "how long; inf: to the end", "gt": 0.0}
@@ -70,10 +75,13 @@ class FaultStep:
     )
 
     def __post_init__(self) -> None:
-        ok = self.device in ("imu", "probes", "escs") or self.device.startswith("probe:")
+        ok = self.device in ("imu", "probes", "escs", "bus", "loop", "stand") or (
+            self.device.startswith(("probe:", "esc:"))
+        )
         if not ok:
             raise ValueError(
-                f"device: must be imu, probes, escs or probe:<name>, got {self.device!r}"
+                "device: must be imu, probes, probe:<name>, escs, esc:<index>, bus, loop or"
+                f" stand, got {self.device!r}"
             )
 
 

@@ -68,6 +68,14 @@ class SupervisorLimits:
         default=5,
         metadata={"unit": "ticks", "doc": "this many overruns in a row: FAILSAFE", "ge": 1},
     )
+    max_esc_errors: int = field(
+        default=0,
+        metadata={
+            "unit": "errors",
+            "doc": "an ESC's error counter rises by more than this after arming: FAILSAFE",
+            "ge": 0,
+        },
+    )
     idle_thrust_N: float = field(
         default=0.3,
         metadata={"unit": "N", "doc": "per-motor thrust while ARMED (idle spin)", "ge": 0.0},
@@ -132,6 +140,8 @@ class Watch:
     tilt_deg: float
     rate_rad_s: float
     overruns_in_row: int
+    esc_errors: tuple[int, int, int, int] = (0, 0, 0, 0)
+    """New errors each ESC reported since arming."""
 
 
 class Supervisor:
@@ -256,6 +266,12 @@ class Supervisor:
                 )
             elif w.overruns_in_row >= lim.max_overruns:
                 reason = f"{w.overruns_in_row} loop overruns in a row"
+            elif max(w.esc_errors) > lim.max_esc_errors:
+                k = max(range(4), key=lambda i: w.esc_errors[i])
+                reason = (
+                    f"ESC {k} reported {w.esc_errors[k]} errors since arming"
+                    f" (limit {lim.max_esc_errors})"
+                )
             if reason:
                 self.failsafe(t_s, reason)
         probes_ok = w.probe_age_s <= lim.probe_timeout_s

@@ -186,6 +186,8 @@ class NodeFaults:
     * ``stuck`` (bool; false): keep sending the values of the moment the fault began.
     * ``silent`` (bool; false): no frames at all (a node with a dead transmitter; an ESC
       keeps receiving commands).
+    * ``errors_per_status`` (int >= 0; 0): an ESC's error counter rises by this much with
+      each esc.Status it sends (a desyncing or overheating ESC).
     """
 
     drop_probability: float = 0.0
@@ -193,6 +195,7 @@ class NodeFaults:
     latency_steps: int = 0
     stuck: bool = False
     silent: bool = False
+    errors_per_status: int = 0
 
     def __setattr__(self, name: str, value: object) -> None:
         if name in _PROBABILITIES:
@@ -203,9 +206,9 @@ class NodeFaults:
             ):
                 raise ValueError(f"{name} must be a probability in [0, 1], got {value!r}")
             value = float(value)
-        elif name == "latency_steps":
+        elif name in ("latency_steps", "errors_per_status"):
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"latency_steps must be an int >= 0, got {value!r}")
+                raise ValueError(f"{name} must be an int >= 0, got {value!r}")
         elif name in ("stuck", "silent") and not isinstance(value, bool):
             raise ValueError(f"{name} must be a bool, got {value!r}")
         object.__setattr__(self, name, value)
@@ -453,6 +456,7 @@ class EscNodeTwin(_NodeBase):
         """Times the motor was stopped because commands stopped arriving."""
         self._stopped = True
         self._held: EscStatus | None = None
+        self.error_count = 0
 
     def command(self, value: int, now_ns: int) -> None:
         """A RawCommand entry for this ESC arrived at ``now_ns``."""
@@ -492,9 +496,10 @@ class EscNodeTwin(_NodeBase):
                 r = world.esc_readings()[self.esc_index]
                 rpm = round(float(r.rpm))
                 cmd = 0 if self._stopped else self.command_value
+                self.error_count = (self.error_count + self.tx.faults.errors_per_status) % 2**32
                 msg = EscStatus(
                     esc_index=self.esc_index,
-                    error_count=0,
+                    error_count=self.error_count,
                     voltage_V=float(r.voltage_V),
                     current_A=float(r.current_A),
                     temperature_K=float(r.temperature_K),
