@@ -142,6 +142,11 @@ class Device(abc.ABC):
     def _note_reconnect(self) -> None:
         self._reconnects += 1
 
+    @property
+    def reconnects(self) -> int:
+        """Times the device was reopened after a loss."""
+        return self._reconnects
+
     def health(self) -> DeviceHealth:
         now = self.clock.now_ns()
         age = float("inf") if self._last_ns is None else max(0.0, (now - self._last_ns) * 1e-9)

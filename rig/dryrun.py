@@ -7,6 +7,7 @@ release, goes ACTIVE. t = 0 is the release; warm-up messages carry negative time
 
 from __future__ import annotations
 
+import asyncio
 import math
 import time
 from collections.abc import Callable
@@ -312,16 +313,29 @@ async def run_lockstep(
         twins.step()
         if intact is not None and twins.imu_intact_frames == intact:
             loop.no_sample()  # the VN-100 twin sent nothing usable this tick (a fault)
+            await asyncio.sleep(0)  # the driver's reopen timer runs while the IMU is away
+        elif not getattr(imu, "connected", True):
+            loop.no_sample()  # the port is down (unplugged): nothing can be read
+            await asyncio.sleep(0)
         else:
             # An intact frame is on the line: wait for the driver to read it, however long the
             # machine takes (the run stays deterministic; the driver's own timeout just makes
             # us ask again); the bound only turns a broken link into an error, not a hang.
             deadline = time.monotonic() + LOCKSTEP_READ_TIMEOUT_S
+            reconnects = getattr(imu, "reconnects", 0)
             while True:
                 try:
                     await loop.tick()
                     break
                 except DeviceTimeout as err:
+                    if (
+                        not getattr(imu, "connected", True)
+                        or getattr(imu, "reconnects", 0) != reconnects
+                    ):
+                        # The port went down, or came back and the frame was sent before the
+                        # driver had reopened it: this tick has no sample.
+                        loop.no_sample()
+                        break
                     if time.monotonic() > deadline:
                         raise DeviceTimeout(
                             "lockstep: the IMU driver did not deliver an intact frame within "

@@ -253,6 +253,16 @@ class Loop:
         self._seq = 0
         self._t0_ns: int | None = None
         self._last_probe_ns: int | None = None
+        self._probe_last_ns: dict[int, int] = {}
+        self._probes_lost: set[int] = set()
+        # IMU freshness: the last sample whose device time advanced (a sensor repeating its
+        # time stamp is stale however often it sends), and since when the values are frozen.
+        self._imu_dev_ns: int | None = None
+        self._imu_fresh_ns: int | None = None
+        self._imu_values: tuple[Any, Any] | None = None
+        self._imu_frozen_since_ns: int | None = None
+        # A noiseless simulated IMU (sensors.ideal) repeats itself at rest: no frozen check.
+        self._frozen_check = not cfg.sensors.ideal
         self._last_esc_ns: int | None = None
         self._probe_seen: dict[int, int] = {}
         self._esc_seen: list[int] = [-1, -1, -1, -1]
@@ -388,9 +398,20 @@ class Loop:
         ]
         for s in new_probes:
             self._probe_seen[s.probe] = s.seq
+            self._probe_last_ns[s.probe] = s.t_ns
             self._last_probe_ns = (
                 s.t_ns if self._last_probe_ns is None else max(self._last_probe_ns, s.t_ns)
             )
+        if self._probe_last_ns:
+            self._watch_probes(t_s)
+        dev = imu.device_time_ns
+        if dev < 0 or self._imu_dev_ns is None or dev > self._imu_dev_ns:  # -1: no device clock
+            self._imu_dev_ns = dev
+            self._imu_fresh_ns = imu.t_ns
+        values = (imu.quaternion_xyzw, imu.omega_B_rad_s)
+        if values != self._imu_values:
+            self._imu_values = values
+            self._imu_frozen_since_ns = imu.t_ns
         esc_tel = self.escs.telemetry()
         new_esc = []
         for i, e in enumerate(esc_tel):
@@ -451,13 +472,16 @@ class Loop:
         sup.check(
             t_s,
             Watch(
-                imu_age_s=_age_s(now, imu.t_ns),
+                imu_age_s=_age_s(now, self._imu_fresh_ns),
                 esc_age_s=_age_s(now, self._last_esc_ns),
                 probe_age_s=_age_s(now, self._last_probe_ns),
                 tilt_deg=tilt,
                 rate_rad_s=rate,
                 overruns_in_row=self.stats.overruns_in_row,
                 esc_errors=self._esc_errors_since_arming(),
+                imu_frozen_s=(
+                    _age_s(imu.t_ns, self._imu_frozen_since_ns) if self._frozen_check else 0.0
+                ),
             ),
         )
         cmd = sup.gate(out.thrust_N)
@@ -564,11 +588,32 @@ class Loop:
                 t_ns,
             )
         self.flush_events(t_ns)
-        self._flush_raw()
         if seq % self.STATS_EVERY == 0:
             sink.put(LoopStatsMsg.TOPIC, self.stats.message(t_s, sink.dropped), t_ns)
         if seq % self.flush_every == 0:
             sink.flush()
+
+    def _watch_probes(self, t_s: float) -> None:
+        """One probe silent beyond the probe timeout is an event (the estimator goes on with
+        the others); all of them silent is the supervisor's degraded mode."""
+        now = self.clock.now_ns()
+        limit_ns = self.supervisor.limits.probe_timeout_s * 1e9
+        names = self._probe_names
+        for i, t in self._probe_last_ns.items():
+            name = names[i] if i < len(names) else str(i)
+            if now - t > limit_ns:
+                if i not in self._probes_lost:
+                    self._probes_lost.add(i)
+                    others = len(self._probe_last_ns) - len(self._probes_lost)
+                    self.supervisor.note(
+                        t_s,
+                        "device",
+                        f"probe {name} silent for {(now - t) * 1e-6:.0f} ms:"
+                        f" wind from the other {others}",
+                    )
+            elif i in self._probes_lost:
+                self._probes_lost.discard(i)
+                self.supervisor.note(t_s, "device", f"probe {name} back")
 
     def _esc_errors_since_arming(self) -> tuple[int, int, int, int]:
         n, b = self._esc_errors, self._esc_error_base
@@ -678,6 +723,7 @@ class Loop:
                 EventMsg.TOPIC, EventMsg(ev.t_s, ev.previous, ev.mode, ev.kind, ev.reason), t_ns
             )
         self._pending_events.clear()
+        self._flush_raw()  # the frames of this tick, or of a stop sent without a sample
 
 
 def build_devices(

@@ -43,6 +43,18 @@ class SupervisorLimits:
             "le": 1.0,
         },
     )
+    imu_frozen_s: float = field(
+        default=0.05,
+        metadata={
+            "unit": "s",
+            "doc": (
+                "IMU values bit-identical this long (a stuck sensor): FAILSAFE; 0: off"
+                " (not with sensors.ideal)"
+            ),
+            "ge": 0.0,
+            "le": 10.0,
+        },
+    )
     esc_timeout_s: float = field(
         default=0.2,
         metadata={"unit": "s", "doc": "no ESC telemetry for this long: FAILSAFE", "gt": 0.0},
@@ -101,7 +113,7 @@ class SupervisorEvent:
     previous: str
     mode: str
     kind: str
-    """transition | degraded | recovered | rejected | command"""
+    """transition | degraded | recovered | rejected | command | fault | device"""
     reason: str
 
 
@@ -142,6 +154,8 @@ class Watch:
     overruns_in_row: int
     esc_errors: tuple[int, int, int, int] = (0, 0, 0, 0)
     """New errors each ESC reported since arming."""
+    imu_frozen_s: float = 0.0
+    """How long the IMU's values have been bit-identical."""
 
 
 class Supervisor:
@@ -250,8 +264,13 @@ class Supervisor:
             reason = ""
             if not w.imu_age_s <= lim.imu_timeout_s:
                 reason = (
-                    f"IMU silent for {w.imu_age_s * 1e3:.1f} ms"
+                    f"IMU silent or stale for {w.imu_age_s * 1e3:.1f} ms"
                     f" (limit {lim.imu_timeout_s * 1e3:.1f})"
+                )
+            elif lim.imu_frozen_s > 0.0 and w.imu_frozen_s > lim.imu_frozen_s:
+                reason = (
+                    f"IMU values frozen for {w.imu_frozen_s * 1e3:.1f} ms"
+                    f" (limit {lim.imu_frozen_s * 1e3:.1f}): a stuck sensor"
                 )
             elif not w.esc_age_s <= lim.esc_timeout_s:
                 reason = (

@@ -6,6 +6,7 @@ import asyncio
 import json
 import os
 import signal
+from dataclasses import replace
 
 import pytest
 
@@ -29,9 +30,9 @@ class QueueImu(ImuDriver):
 
     def push(self, omega: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
         self.seq += 1
-        self.q.put_nowait(
-            ImuSample(self.clock.now_ns(), self.seq, -1, LEVEL, omega, (0.0, 0.0, 9.8))
-        )
+        # A real gyro is never bit-exact twice (the rig treats a frozen IMU as stuck).
+        w = (omega[0] + 1e-6 * (self.seq % 7), omega[1], omega[2])
+        self.q.put_nowait(ImuSample(self.clock.now_ns(), self.seq, -1, LEVEL, w, (0.0, 0.0, 9.8)))
 
     async def _open_internal(self) -> None:
         pass
@@ -80,8 +81,9 @@ class RecordingEscs(EscBank):
         return [EscTelemetry(now, i, 12000.0, 16.0, 1.0, 300.0, 0) for i in range(4)]
 
 
-def make(pre_ok: bool = True) -> tuple[Loop, QueueImu, RecordingEscs]:
+def make(pre_ok: bool = True, imu_timeout_s: float = 0.005) -> tuple[Loop, QueueImu, RecordingEscs]:
     cfg = RigConfig()
+    cfg = replace(cfg, supervisor=replace(cfg.supervisor, imu_timeout_s=imu_timeout_s))
     clock = MonotonicClock()
     imu, probes, escs = QueueImu(clock), NoProbes(clock), RecordingEscs(clock)
     loop: Loop | None = None
@@ -157,6 +159,27 @@ async def test_sigterm_estops_and_ends_the_run() -> None:
     assert escs.sent[-1] == (0.0, 0.0, 0.0, 0.0)
 
 
+async def test_a_controller_error_failsafes_on_that_tick_and_the_loop_goes_on() -> None:
+    loop, imu, escs = make(imu_timeout_s=1.0)  # a loaded machine must not trip the IMU first
+    runner = LiveRunner(loop)
+    run = asyncio.create_task(runner.run(max_duration_s=5.0))
+    await _feed(imu, 5)
+    runner.handle_local("arm", b'{"confirm": true}')
+    runner.handle_local("activate", b"{}")
+    await _feed(imu, 3)
+    assert escs.sent[-1] != (0.0, 0.0, 0.0, 0.0)
+
+    loop.feedforward = None
+    loop.model = None  # type: ignore[assignment]  # the next tick fails inside control_step
+    await _feed(imu, 2)
+    assert loop.supervisor.mode is Mode.FAILSAFE
+    assert "controller error: AttributeError" in loop.supervisor.events[-1].reason
+    assert escs.sent[-1] == (0.0, 0.0, 0.0, 0.0)
+    assert not run.done()  # the rig stays up to show the operator why
+    runner.request_stop("test")
+    await run
+
+
 async def test_an_error_in_the_loop_stops_the_motors_and_is_raised() -> None:
     loop, imu, escs = make()
     runner = LiveRunner(loop)
@@ -165,8 +188,7 @@ async def test_an_error_in_the_loop_stops_the_motors_and_is_raised() -> None:
     runner.handle_local("arm", b'{"confirm": true}')
     runner.handle_local("activate", b"{}")
 
-    loop.feedforward = None
-    loop.model = None  # type: ignore[assignment]  # the next tick fails inside control_step
+    loop.summary = None  # type: ignore[assignment]  # the next tick fails after the command
     await _feed(imu, 2)
     with pytest.raises(AttributeError):
         await asyncio.wait_for(run, 2.0)
