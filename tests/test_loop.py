@@ -206,5 +206,7 @@ async def test_raw_device_bytes_are_recorded_on_their_own_channels(tmp_path: Pat
             if out is not None and isinstance(out.msg, RawCommand):
                 commands.append(out.msg.cmd)
     controls = [m.data for m in iter_messages(log, ["control"])]
-    assert len(commands) == len(controls)  # one RawCommand broadcast per tick
+    # One RawCommand broadcast per tick, and the stop at the end of the run.
+    assert len(commands) == len(controls) + 1
+    assert commands[-1] == (0, 0, 0, 0)
     assert any(c != (0, 0, 0, 0) for c in commands)
