@@ -249,7 +249,7 @@ class BusConfig:
             )
         for name in ("tls_root_ca", "tls_cert", "tls_key", "password_file", "users_file"):
             path = getattr(self, name)
-            if path and not Path(path).expanduser().is_file():
+            if path and not _is_file(path):
                 raise ValueError(f"{name}: no such file {path!r}")
         if bool(self.tls_cert) != bool(self.tls_key):
             raise ValueError("tls_key: give tls_cert and tls_key together")
@@ -287,6 +287,13 @@ class BusConfig:
     def redacted(self) -> BusConfig:
         """A copy without the password, for logs and ``rig config show``."""
         return replace(self, password="***" if self.password else "")
+
+
+def _is_file(path: str) -> bool:
+    try:
+        return Path(path).expanduser().is_file()
+    except RuntimeError:  # "~name/..." of an unknown user: no home directory to expand
+        return False
 
 
 def zenoh_config(

@@ -251,7 +251,9 @@ def from_dict(data: dict[str, Any], source: str = "(dict)") -> RigConfig:
     known = [*_SECTIONS, "probe", "devices"]
     for key in data:
         if key not in known:
-            raise ConfigError(f"{key}: unknown section; valid sections: {', '.join(known)}")
+            raise ConfigError(
+                f"{schema.show_key(key)}: unknown section; valid sections: {', '.join(known)}"
+            )
     kwargs: dict[str, Any] = {"source": source}
     for key, cls in _SECTIONS.items():
         if key in data:
@@ -277,7 +279,9 @@ def from_dict(data: dict[str, Any], source: str = "(dict)") -> RigConfig:
             raise ConfigError("devices: must be a table")
         for key in dev:
             if key not in ("imu", "probes", "escs"):
-                raise ConfigError(f"devices.{key}: unknown device role; valid: imu, probes, escs")
+                raise ConfigError(
+                    f"devices.{schema.show_key(key)}: unknown device role; valid: imu, probes, escs"
+                )
         kwargs["devices"] = DevicesConfig(
             **{
                 role: _load_device(role, dev[role])
@@ -305,10 +309,16 @@ def load_config(path: str | Path | None = None) -> RigConfig:
         raise ConfigError(f"{p}: config file not found", hint="pass --config PATH") from err
     except OSError as err:
         raise ConfigError(f"{p}: cannot read config file: {err.strerror}") from err
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{p}: not UTF-8 text (byte {err.start}: {err.reason})") from err
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{p}: not valid TOML: {err}") from err
+    except ValueError as err:  # tomllib lets int()'s limit through: more than 4300 digits
+        raise ConfigError(f"{p}: not valid TOML: {err}") from err
+    except RecursionError as err:
+        raise ConfigError(f"{p}: not valid TOML: arrays or tables nested too deeply") from err
     try:
         return from_dict(data, source=str(p))
     except ConfigError as err:

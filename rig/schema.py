@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 import typing
 from collections.abc import Mapping
@@ -30,8 +31,22 @@ T = TypeVar("T")
 _META_KEYS = frozenset({"unit", "doc", "gt", "ge", "lt", "le", "choices"})
 
 
-def _join(path: str, key: str) -> str:
-    return f"{path}.{key}" if path else key
+# A key that TOML would accept bare (letters, digits, '-', '_') is shown as is; any other key
+# (empty, with whitespace, control characters, dots, quotes, ...) is shown quoted, repr()-style,
+# so that an error message stays one line and its key path stays unambiguous.
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def show_key(key: object) -> str:
+    """``key`` as it appears in an error message: bare if TOML allows it bare, else quoted."""
+    if isinstance(key, str) and _BARE_KEY.fullmatch(key):
+        return key
+    return repr(key)
+
+
+def _join(path: str, key: object) -> str:
+    k = show_key(key)
+    return f"{path}.{k}" if path else k
 
 
 def _show(value: Any) -> str:
@@ -41,7 +56,18 @@ def _show(value: Any) -> str:
         return "true" if value else "false"
     if isinstance(value, dict):
         return "a table"
-    return repr(value)
+    try:
+        return repr(value)
+    except ValueError:  # an integer of more digits than int -> str allows (4300)
+        return f"an integer of {value.bit_length()} bits"
+
+
+def _num(value: int | float) -> str:
+    """A number for a message; an integer too large for a float is shown exactly."""
+    try:
+        return f"{value:g}"
+    except OverflowError:
+        return _show(value)
 
 
 def _type_name(tp: Any) -> str:
@@ -83,7 +109,10 @@ def convert(tp: Any, value: Any, path: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{path}: must be a number, got {_show(value)}")
-        f = float(value)
+        try:
+            f = float(value)
+        except OverflowError:  # an integer beyond the float range
+            raise ConfigError(f"{path}: must be finite, got {_show(value)}") from None
         if not math.isfinite(f):
             raise ConfigError(f"{path}: must be finite, got {_show(value)}")
         return f
@@ -129,7 +158,7 @@ def check_bounds(meta: Mapping[str, Any], value: Any, path: str) -> None:
             ("le", "<=", lambda a, b: a <= b),
         ):
             if key in meta and not ok(value, meta[key]):
-                raise ConfigError(f"{path}: must be {op} {meta[key]:g}, got {value:g}")
+                raise ConfigError(f"{path}: must be {op} {meta[key]:g}, got {_num(value)}")
     if isinstance(value, tuple):
         for i, v in enumerate(value):
             check_bounds(
@@ -151,7 +180,7 @@ def load(cls: type[T], data: Mapping[str, Any], path: str = "") -> T:
     unknown = [k for k in data if k not in fields]
     if unknown:
         valid = ", ".join(sorted(fields)) or "(none)"
-        raise ConfigError(f"{_join(path, str(unknown[0]))}: unknown key; valid keys here: {valid}")
+        raise ConfigError(f"{_join(path, unknown[0])}: unknown key; valid keys here: {valid}")
     kwargs: dict[str, Any] = {}
     for name, f in fields.items():
         sub = _join(path, name)
@@ -166,7 +195,7 @@ def load(cls: type[T], data: Mapping[str, Any], path: str = "") -> T:
     except ValueError as err:
         if isinstance(err, ConfigError):
             raise
-        raise ConfigError(f"{_join(path, str(err))}" if path else str(err)) from err
+        raise ConfigError(f"{path}.{err}" if path else str(err)) from err
 
 
 def describe(obj: Any, path: str = "") -> list[tuple[str, Any, str, str]]:

@@ -1,9 +1,10 @@
 """Fuzzing of everything that takes outside input: commands, rig.toml, and the wire parsers.
 
-CI runs a short smoke (the default example counts). The full campaign is the same tests with
-``FLOWRIG_FUZZ_EXAMPLES`` set, e.g. one million per target (docs/fuzzing.md):
-
-    FLOWRIG_FUZZ_EXAMPLES=1000000 .venv/bin/python -m pytest tests/test_fuzz.py -p no:cacheprovider
+CI runs a short smoke (the default example counts) and replays the checked-in seed corpus of
+the atheris harnesses (``tests/fuzz_corpus/``) through them, so the harnesses stay correct
+without atheris installed. The campaign of one million inputs per target is coverage-guided,
+``tests/fuzz_atheris.py`` (docs/fuzzing.md); the hypothesis properties here scale with
+``FLOWRIG_FUZZ_EXAMPLES``.
 
 Properties: no input crashes (only the documented error types come out), no input hangs (the
 parsers are bounded), and an accepted input is a valid one.
@@ -15,8 +16,11 @@ import contextlib
 import math
 import os
 import tomllib
+from pathlib import Path
 
+import fuzz_targets
 import msgspec
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -165,3 +169,116 @@ def test_dronecan_frames_never_crash(frames: list[tuple[int, bytes, bool, bool]]
 @given(st.binary(max_size=64))
 def test_slcan_lines_never_crash(line: bytes) -> None:
     parse_slcan_line(line)
+
+
+# --------------------------------------------------------------------------------------------
+# The atheris harnesses over their checked-in seed corpus (no atheris needed)
+# --------------------------------------------------------------------------------------------
+
+CORPUS = Path(__file__).parent / "fuzz_corpus"
+
+
+@pytest.mark.parametrize("target", sorted(fuzz_targets.TARGETS))
+def test_harness_accepts_its_seed_corpus(target: str) -> None:
+    files = sorted((CORPUS / target).iterdir())
+    assert len(files) >= 5, (
+        f"{target}: seed corpus missing (python tests/fuzz_atheris.py --write-seeds)"
+    )
+    for f in files:
+        fuzz_targets.TARGETS[target](f.read_bytes())
+
+
+def test_seed_corpus_is_what_seed_inputs_builds() -> None:
+    seeds = fuzz_targets.seed_inputs((CORPUS / "config_toml" / "rig.toml").read_text())
+    assert sorted(seeds) == sorted(p.name for p in CORPUS.iterdir() if p.is_dir())
+    for target, files in seeds.items():
+        on_disk = {p.name: p.read_bytes() for p in (CORPUS / target).iterdir()}
+        assert on_disk == files, (
+            f"{target}: regenerate with python tests/fuzz_atheris.py --write-seeds"
+        )
+
+
+def test_seed_corpus_holds_valid_inputs() -> None:
+    """The seeds reach past the first check: valid commands, configs, frames and lines."""
+    from drivers.dronecan.codec import Decoder
+    from drivers.slcan import SlcanFrame
+    from drivers.vectornav.protocol import BinaryStreamParser
+    from rig.config import load_config
+
+    for name in COMMANDS:
+        head, _, payload = (CORPUS / "command" / name).read_bytes().partition(b"\n")
+        assert type(decode_command(head.decode(), payload)) is COMMANDS[name]
+    for f in (CORPUS / "config_toml").iterdir():
+        if not f.name.startswith("bad-"):
+            load_config(f)
+    p = BinaryStreamParser()
+    assert len(p.feed((CORPUS / "vn100" / "frame-usual").read_bytes()[1:])) == 1
+    kinds = set()
+    for f in (CORPUS / "dronecan").iterdir():
+        d = Decoder()
+        kinds |= {
+            type(r.msg).__name__
+            for m in fuzz_targets.dronecan_frames(f.read_bytes())
+            if (r := d.feed(m))
+        }
+    assert kinds == {"RawCommand", "EscStatus", "RawAirData", "NodeStatus"}
+    assert isinstance(parse_slcan_line((CORPUS / "slcan" / "line-00").read_bytes()), SlcanFrame)
+
+
+# --------------------------------------------------------------------------------------------
+# Regressions found by fuzzing
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("doc", "start"),
+    [
+        ({"rig": {"\n": None}}, "rig.'\\n': unknown key"),  # hypothesis: a newline in the key
+        ({"rig": {"": 1}}, "rig.'': unknown key"),
+        ({"rig": {"a.b": 1}}, "rig.'a.b': unknown key"),
+        ({"rig": {"a b": 1}}, "rig.'a b': unknown key"),
+        ({"rig": {"k_R-2": 1}}, "rig.k_R-2: unknown key"),  # a bare TOML key stays bare
+        ({"x\ry": {}}, "'x\\ry': unknown section"),
+        ({"devices": {"\t": {}}}, "devices.'\\t': unknown device role"),
+    ],
+)
+def test_config_error_quotes_keys_that_are_not_bare(doc: dict, start: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        from_dict(doc)
+    msg = str(info.value)
+    assert msg.startswith(start) and "\n" not in msg and "\r" not in msg
+
+
+@pytest.mark.parametrize(
+    ("doc", "start"),
+    [
+        # atheris: an integer beyond the float range for a float key, and past a bound
+        ({"loop": {"rate_hz": 10**400}}, "loop.rate_hz: must be finite, got 1000"),
+        ({"sim": {"substeps": 10**400}}, "sim.substeps: must be <= 100, got 1000"),
+        ({"sim": {"seed": -(10**5000)}}, "sim.seed: must be >= 0, got an integer of 16610 bits"),
+        # atheris: "~user" of an unknown user made Path.expanduser raise RuntimeError
+        ({"bus": {"tls_key": "~no-such-user-x/k.pem"}}, "bus.tls_key: no such file"),
+    ],
+)
+def test_config_fuzz_regressions(doc: dict, start: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        from_dict(doc)
+    assert str(info.value).startswith(start), str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("data", "part"),
+    [
+        (b"[rig]\nid = '\xff'\n", "not UTF-8 text"),  # UnicodeDecodeError escaped
+        (b"a = " + b"[" * 3000, "nested too deeply"),  # RecursionError escaped from tomllib
+        (b"a = 1" + b"0" * 4400, "not valid TOML"),  # int() digit limit escaped from tomllib
+    ],
+)
+def test_load_config_fuzz_regressions(tmp_path: Path, data: bytes, part: str) -> None:
+    from rig.config import load_config
+
+    p = tmp_path / "rig.toml"
+    p.write_bytes(data)
+    with pytest.raises(ConfigError) as info:
+        load_config(p)
+    assert part in str(info.value) and "\n" not in str(info.value)
