@@ -18,9 +18,11 @@ ns in lockstep.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import struct
+import tempfile
 import zlib
 from pathlib import Path
 from typing import IO, Any
@@ -146,7 +148,12 @@ class McapWriter:
         self._chunk = bytearray()
         self._index: dict[int, list[tuple[int, int]]] = {}
         self._t0 = self._t1 = 0
-        self._chunk_indexes: list[ChunkIndex] = []
+        # Chunk indexes go to a spool file as they are made, not to a list: a long log has
+        # hundreds of thousands of chunks, and the writer's memory must not grow with the log
+        # (the soak, docs/soak.md). finish() copies the spool into the summary.
+        self._chunk_index_spool: IO[bytes] = tempfile.TemporaryFile(prefix="flowrig-mcap-")  # noqa: SIM115 (closed by finish or discard_spool)
+        self._chunk_index_bytes = 0
+        self._chunk_count = 0
         self._metadata_indexes: list[MetadataIndex] = []
         self._attachment_indexes: list[AttachmentIndex] = []
         self._counts: dict[int, int] = {}
@@ -258,7 +265,7 @@ class McapWriter:
             parts.append(rec)
             self._counts[cid] += len(entries)
         self._write(b"".join(parts))  # the chunk and its indexes reach the file together
-        self._chunk_indexes.append(
+        rec = _record(
             ChunkIndex(
                 chunk_length=len(chunk),
                 chunk_start_offset=start,
@@ -271,10 +278,17 @@ class McapWriter:
                 uncompressed_size=len(raw),
             )
         )
+        self._chunk_index_spool.write(rec)
+        self._chunk_index_bytes += len(rec)
+        self._chunk_count += 1
         self._first_ns = self._t0 if self._first_ns is None else min(self._first_ns, self._t0)
         self._last_ns = max(self._last_ns, self._t1)
         self._chunk = bytearray()
         self._index = {}
+
+    def discard_spool(self) -> None:
+        """Close the chunk-index spool file (after finish(), or when giving up on the log)."""
+        self._chunk_index_spool.close()
 
     def finish(self) -> None:
         """Write the last chunk, the summary and the footer (the file stays open)."""
@@ -285,41 +299,48 @@ class McapWriter:
             attachment_count=len(self._attachment_indexes),
             channel_count=len(self._channels),
             channel_message_counts=dict(self._counts),
-            chunk_count=len(self._chunk_indexes),
+            chunk_count=self._chunk_count,
             message_count=sum(self._counts.values()),
             message_end_time=self._last_ns,
             message_start_time=self._first_ns or 0,
             metadata_count=len(self._metadata_indexes),
             schema_count=len(self._schemas),
         )
-        groups: list[tuple[int, list[Any]]] = [
-            (Opcode.SCHEMA, list(self._schemas)),
-            (Opcode.CHANNEL, list(self._channels)),
-            (Opcode.STATISTICS, [stats]),
-            (Opcode.CHUNK_INDEX, list(self._chunk_indexes)),
-            (Opcode.ATTACHMENT_INDEX, list(self._attachment_indexes)),
-            (Opcode.METADATA_INDEX, list(self._metadata_indexes)),
-        ]
-        summary = bytearray()
+        # Each group is written as it is built; the chunk indexes are copied from the spool.
         offsets = bytearray()
+        pos = summary_start
+        groups: tuple[tuple[int, list[Any] | None], ...] = (
+            (Opcode.SCHEMA, self._schemas),
+            (Opcode.CHANNEL, self._channels),
+            (Opcode.STATISTICS, [stats]),
+            (Opcode.CHUNK_INDEX, None),
+            (Opcode.ATTACHMENT_INDEX, self._attachment_indexes),
+            (Opcode.METADATA_INDEX, self._metadata_indexes),
+        )
         for opcode, records in groups:
-            if not records:
-                continue
-            blob = b"".join(_record(r) for r in records)
-            offsets += _record(
-                SummaryOffset(
-                    group_opcode=opcode,
-                    group_start=summary_start + len(summary),
-                    group_length=len(blob),
+            if records is None:
+                length = self._chunk_index_bytes
+                spool = self._chunk_index_spool
+                spool.flush()
+                spool.seek(0)
+                while block := spool.read(1 << 20):
+                    self._write(block)
+            else:
+                blob = b"".join(_record(r) for r in records)
+                length = len(blob)
+                self._write(blob)
+            if length:
+                offsets += _record(
+                    SummaryOffset(group_opcode=opcode, group_start=pos, group_length=length)
                 )
-            )
-            summary += blob
+            pos += length
+        self.discard_spool()
         footer = Footer(
             summary_start=summary_start,
-            summary_offset_start=summary_start + len(summary),
+            summary_offset_start=pos,
             summary_crc=0,  # "not available"
         )
-        self._write(bytes(summary) + bytes(offsets) + _record(footer) + MCAP_MAGIC)
+        self._write(bytes(offsets) + _record(footer) + MCAP_MAGIC)
 
 
 class Recorder:
@@ -414,4 +435,15 @@ class Recorder:
         try:
             self._writer.finish()
         finally:
+            self._writer.discard_spool()
             self._fh.close()
+
+    def abort(self) -> None:
+        """Give up on the file after a failed write (a full disk): close it as it is, without
+        the open chunk and the summary. What reached it reads (``rig log recover``)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._writer.discard_spool()
+        with contextlib.suppress(OSError):
+            self._fh.close()  # its buffer may fail to flush again; the descriptor closes

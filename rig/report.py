@@ -113,8 +113,8 @@ def load_run(path: str | Path, name: str | None = None) -> RunData:
 def summarize(run: RunData) -> dict[str, Any]:
     """Peak and steady error, settling time, time saturated, RMS wind-estimate error."""
     tracker = SummaryTracker()
-    tracker.errors_deg.extend(run.error_deg.tolist())
-    tracker.times_s.extend(run.t_s.tolist())
+    for t, e in zip(run.t_s.tolist(), run.error_deg.tolist(), strict=True):
+        tracker.add(t, e)
     dt = float(np.median(np.diff(run.t_s))) if len(run.t_s) > 1 else 0.0
     settle = tracker.settle_time_s()
     out: dict[str, Any] = {

@@ -65,7 +65,13 @@ def control_model(p: StandParams) -> ControlModel:
 
 @dataclass(slots=True)
 class SummaryTracker:
-    """Running figures of a run, updated every ACTIVE tick (what `rig sim` prints)."""
+    """Running figures of a run, updated every ACTIVE tick (what `rig sim` prints).
+
+    Memory stays bounded by a tenth of the run, not the whole run (an hour at 800 Hz is 2.9M
+    ticks): the settle time is followed as the ticks come, and only the errors that can still
+    be in the last 10 % are kept (``_tail``, from index ``_tail_start`` of the run on), so the
+    steady error is the same sum over the same values as over the full series.
+    """
 
     SETTLE_BAND_DEG: ClassVar[float] = 0.1
 
@@ -73,37 +79,55 @@ class SummaryTracker:
     peak_error_deg: float = 0.0
     final_error_deg: float = math.nan
     peak_thrust_N: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
-    errors_deg: array = field(default_factory=lambda: array("d"))
-    times_s: array = field(default_factory=lambda: array("d"))
+    _tail: array = field(default_factory=lambda: array("d"))
+    _tail_start: int = 0
+    _settle_s: float = 0.0
+    _outside: bool = False
 
     def steady_error_deg(self) -> float:
         """Mean error over the last 10 % of the controlled ticks."""
-        n = len(self.errors_deg)
+        n = self.ticks
         if n == 0:
             return math.nan
-        tail = self.errors_deg[n - max(1, n // 10) :]
+        first = n - max(1, n // 10)
+        tail = self._tail[first - self._tail_start :]
         return sum(tail) / len(tail)
 
     def settle_time_s(self) -> float:
-        """Time after which the error stays inside the band: the end of the last tick outside
-        it (0 if never outside, inf if still outside at the end)."""
-        band = self.SETTLE_BAND_DEG
-        n = len(self.errors_deg)
-        for i in range(n - 1, -1, -1):
-            if self.errors_deg[i] > band:
-                return math.inf if i == n - 1 else self.times_s[i + 1]
-        return 0.0
+        """Time after which the error stays inside the band: the time of the first tick back
+        inside it after the last tick outside (0 if never outside, inf if still outside)."""
+        return math.inf if self._outside else self._settle_s
+
+    @property
+    def kept_bytes(self) -> int:
+        """Bytes of per-tick data held (bounded by about a fifth of the run's ticks)."""
+        return len(self._tail) * self._tail.itemsize
+
+    def add(self, t_s: float, error_deg: float) -> None:
+        """One controlled tick's error (``update`` calls this; reports feed logged series)."""
+        self.ticks += 1
+        e = error_deg
+        if self._outside:
+            self._settle_s = t_s
+            self._outside = False
+        if e > self.SETTLE_BAND_DEG:
+            self._outside = True
+        self._tail.append(e)
+        # The steady window starts at ticks - ticks // 10 and only moves forward: drop what is
+        # before it once that is more than what is kept (amortised O(1), at most ~2x the window).
+        n = self.ticks
+        dead = (n - max(1, n // 10)) - self._tail_start
+        if dead > 1024 and dead > len(self._tail) - dead:
+            del self._tail[:dead]
+            self._tail_start += dead
+        if e > self.peak_error_deg:
+            self.peak_error_deg = e
+        self.final_error_deg = e
 
     def update(self, state: StateMsg, control: ControlMsg) -> None:
         if state.mode != "ACTIVE":
             return  # the figures of a run are those of the controlled stand
-        self.ticks += 1
-        e = state.error_angle_deg
-        self.errors_deg.append(e)
-        self.times_s.append(state.t_s)
-        if e > self.peak_error_deg:
-            self.peak_error_deg = e
-        self.final_error_deg = e
+        self.add(state.t_s, state.error_angle_deg)
         pk = self.peak_thrust_N
         for i, t in enumerate(control.thrust_cmd_N):
             if t > pk[i]:

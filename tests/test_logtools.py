@@ -181,3 +181,36 @@ def test_cli_handlers(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     (tmp_path / "junk.mcap").write_bytes(b"not an mcap file at all")
     with pytest.raises(LogError, match="not an MCAP file"):
         log_info(tmp_path / "junk.mcap")
+
+
+def test_a_many_chunk_log_keeps_its_chunk_indexes_on_disk_and_reads(tmp_path: Path) -> None:
+    """The writer spools its chunk indexes (its memory does not grow with the log); the
+    summary it writes from the spool is what the mcap library reads."""
+    from mcap.reader import make_reader
+
+    from rig.messages import StateMsg
+    from rig.recorder import Recorder
+
+    path = tmp_path / "long.mcap"
+    rec = Recorder(path, chunk_size=512, metadata={"flowrig": {"mode": "test"}})
+    n = 4000
+    for i in range(1, n + 1):
+        msg = StateMsg(i * 1.25e-3, i, (0.0, 0.0, 0.0, 1.0), (0.0, 0.0, 0.0),
+                       (0.0, 0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.0, 0.0, "ACTIVE")  # fmt: skip
+        rec.write("state", msg, i * 1_250_000)
+    writer = rec._writer
+    assert not hasattr(writer, "_chunk_indexes")
+    rec.close()
+    chunks = writer._chunk_count
+    assert chunks > 500
+    with path.open("rb") as fh:
+        summary = make_reader(fh).get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert len(summary.chunk_indexes) == chunks == summary.statistics.chunk_count
+        assert summary.statistics.message_count >= n
+        starts = [c.message_start_time for c in summary.chunk_indexes]
+        assert starts == sorted(starts) and starts[0] == 1_250_000
+        seqs = [m.sequence for _, ch, m in make_reader(fh).iter_messages() if ch.topic == "state"]
+    assert seqs == list(range(1, n + 1))
+    info = log_info(path)
+    assert info["complete"] and info["chunks"] == chunks
