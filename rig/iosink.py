@@ -20,16 +20,32 @@ serves on ``rig/<rig_id>/status`` is whatever the loop last gave :meth:`ProcessS
 While it keeps up, the I/O process reads the pipe every 10 ms rather than at every tick (the
 wake-ups would cost more than the work); when behind, it reads continuously.
 
+A recorder that fails is a stop, not a silent loss: when the I/O process dies (the pipe breaks
+or closes) or reports that it cannot write the log (a full disk, a file size limit: it then stops
+recording but keeps publishing and serving), :meth:`ProcessSink.check` returns the reason, and
+the real-time loop stops the motors (FAILSAFE) and ends the run; :meth:`ProcessSink.close` then
+raises :class:`SinkError` with it. A dead recorder never blocks a real-time loop: its messages
+are dropped and counted. The I/O process ignores ``SIGXFSZ``, so a file size limit shows as a
+write error (``EFBIG``) like a full disk (``ENOSPC``); ``FLOWRIG_IO_FSIZE_LIMIT_BYTES`` in its
+environment sets such a limit at start (fault campaigns and tests).
+
+Commands that the command server refuses before the loop sees them (not JSON, too large, over
+the rate limit, a glob key) are reported back to the loop, which logs each as a ``rejected``
+event (at most :data:`REFUSAL_EVENTS_PER_S` a second; the rest are counted in the next one).
+
 Records on the main pipe: ``(-1, tid, topic, class)`` declares a topic, ``(tid, t_ns, values)``
 is a message, ``(-2, request_id, reply)`` a command reply, ``(-3, status_json)`` a status.
-Frames on the command pipe: ``(request_id, name, payload, authenticated, t_monotonic_ns)``;
-request id -1 is the I/O process's start-up report (``("ready", "")`` or ``("error", text)``).
+Frames on the back pipe: ``(request_id, name, payload, authenticated, t_monotonic_ns)`` is a
+command; request id -1 is a report of the I/O process (``("ready", "")`` once the bus is open,
+``("error", text)`` when it cannot open the bus or write the log), -2 a command the bus refused
+(``(name, reason)``).
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import fcntl
 import marshal
 import multiprocessing as mp
@@ -64,6 +80,12 @@ BUS_START_TIMEOUT_S = 20.0
 _CMD_BACKLOG_BYTES = 256 * 1024
 _COALESCE_S = 0.01
 _COALESCE_BELOW_BYTES = 64 * 1024
+REP_REPORT, REP_REFUSED = -1, -2
+FSIZE_LIMIT_ENV = "FLOWRIG_IO_FSIZE_LIMIT_BYTES"
+"""Environment of the I/O process: a file size limit (bytes) on the log, as if the disk filled
+up there (fault campaigns and tests)."""
+REFUSAL_EVENTS_PER_S = 50.0
+"""Bus refusals logged as events per second at most (a flood must not flood the log)."""
 
 
 class SinkError(RigError):
@@ -122,6 +144,17 @@ def _wire_class(cls: type[Any]) -> type[Any]:
     return wire
 
 
+def _exit_text(code: int | None) -> str:
+    if code is None:
+        return "exited"
+    if code < 0:
+        try:
+            return f"was killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"was killed by signal {-code}"
+    return f"exited with code {code}"
+
+
 class ProcessSink:
     """Hand messages to an I/O process that records and publishes them (see the module doc).
 
@@ -152,13 +185,13 @@ class ProcessSink:
         with contextlib.suppress(OSError):  # keep the default size where not allowed
             fcntl.fcntl(w, _F_SETPIPE_SZ, PIPE_BYTES)
         os.set_blocking(w, False)
-        cmd_r: Any = None
-        cmd_w: Any = None
+        # The back pipe: commands (with a bus) and the I/O process's reports (always).
+        cmd_r, cmd_w = ctx.Pipe(duplex=False)
         if self.bus is not None:
-            cmd_r, cmd_w = ctx.Pipe(duplex=False)
             with contextlib.suppress(OSError):
                 fcntl.fcntl(cmd_w.fileno(), _F_SETPIPE_SZ, PIPE_BYTES)
-            os.set_blocking(cmd_r.fileno(), False)
+        os.set_blocking(cmd_r.fileno(), False)
+        self.log_path = log_path
         self._proc = ctx.Process(
             target=_io_main,
             args=(
@@ -187,8 +220,15 @@ class ProcessSink:
         self._pending = bytearray()
         self._dropped = 0
         self._closed = False
-        if cmd_w is not None:
-            cmd_w.close()
+        self._commands: list[tuple[int, str, bytes, bool, int]] = []
+        self._refusals: list[str] = []
+        self.failure: str | None = None
+        """Why the recorder failed (None while it works); see :meth:`check`."""
+        self.failure_ns: int | None = None
+        """When (monotonic ns) the failure happened or was noticed."""
+        self._dead = False
+        cmd_w.close()
+        if self.bus is not None:
             try:
                 self._await_bus()
             except BaseException:
@@ -217,8 +257,12 @@ class ProcessSink:
         self._batch.append((tid, t_ns, self._getters[cls](msg)))
 
     def flush(self) -> None:
-        """Send this tick's batch."""
+        """Send this tick's batch (a dead recorder's batches are dropped and counted)."""
         if not self._batch:
+            return
+        if self._dead:
+            self._dropped += 1
+            self._batch.clear()
             return
         if self._pending and not self.block_when_full and len(self._pending) > PIPE_BYTES:
             # The I/O process is far behind: drop this batch's data rather than grow without
@@ -241,19 +285,72 @@ class ProcessSink:
                     return
                 select.select([], [self._w], [], 1.0)
                 if not self._proc.is_alive():
-                    raise SinkError("the recorder process died") from None
+                    self._die(f"the recorder process {_exit_text(self._proc.exitcode)}")
+                    raise SinkError(self.failure or "the recorder process died") from None
                 continue
             except BrokenPipeError as err:
-                raise SinkError("the recorder process is gone (broken pipe)") from err
+                self._die("the recorder process is gone (broken pipe)")
+                if block:
+                    raise SinkError(self.failure or "the recorder process is gone") from err
+                return
             del self._pending[:n]
+
+    # --- failures ---------------------------------------------------------------------------
+    def _fail(self, reason: str, t_ns: int | None = None) -> None:
+        if self.failure is None:
+            self.failure = reason
+            self.failure_ns = t_ns if t_ns else time.monotonic_ns()
+
+    def _die(self, reason: str) -> None:
+        """The I/O process is gone: keep what it said before it went, drop from now on."""
+        self._read_back()  # its last report (e.g. a write error) says more than the pipe
+        self._fail(reason)
+        self._dead = True
+        self._pending.clear()
+        self._batch.clear()
+
+    def check(self) -> str | None:
+        """Why the recorder failed, or None while it works; never blocks (one read of the
+        back pipe). A failure is the I/O process dying, or its report that it cannot write
+        the log (it then goes on publishing and serving, without recording)."""
+        if self.failure is None and not self._closed:
+            self._read_back()
+        return self.failure
 
     # --- the bus ----------------------------------------------------------------------------
     def poll_commands(self) -> list[tuple[int, str, bytes, bool]]:
         """Commands that arrived on the bus since the last call: ``(request_id, name, payload,
         authenticated)``. Never blocks; empty without a bus. Answer each with :meth:`reply`."""
+        if self._closed:
+            return []
+        self._read_back()
+        if self.bus is None or not self._commands:
+            return []
+        out: list[tuple[int, str, bytes, bool]] = []
+        now = time.monotonic_ns()
+        for rid, name, payload, authenticated, t_ns in self._commands:
+            if now - t_ns > COMMAND_MAX_AGE_S * 1e9 and name != "estop":
+                continue  # its querier is being told "rig did not answer"
+            out.append((rid, name, payload, authenticated))
+        self._commands.clear()
+        return out
+
+    def poll_refusals(self) -> list[str]:
+        """Commands the bus refused before the loop could see them, since the last call: one
+        reason each (``"nudge: payload is not valid JSON (...)"``), for the loop to log."""
+        if not self._closed:
+            self._read_back()
+        if self._refusals:
+            out, self._refusals = self._refusals, []
+            return out
+        return []
+
+    def _read_back(self) -> None:
+        """Take what the I/O process sent back: commands, refusals, reports; notice its exit."""
         conn = self._cmd_conn
         if conn is None:
-            return []
+            return
+        eof = False
         while True:
             try:
                 chunk = os.read(conn.fileno(), 65536)
@@ -262,17 +359,29 @@ class ProcessSink:
             except OSError:
                 break
             if not chunk:
+                eof = True
                 break
             self._cmd_buf += chunk
-        out: list[tuple[int, str, bytes, bool]] = []
-        now = time.monotonic_ns()
-        for rid, name, payload, authenticated, t_ns in self._frames():
-            if rid < 0:
-                continue
-            if now - t_ns > COMMAND_MAX_AGE_S * 1e9 and name != "estop":
-                continue  # its querier is being told "rig did not answer"
-            out.append((rid, name, payload, authenticated))
-        return out
+        if self._cmd_buf:
+            for frame in self._frames():
+                rid = frame[0]
+                if rid >= 0:
+                    self._commands.append(frame)
+                elif rid == REP_REFUSED:
+                    text = frame[2]
+                    self._refusals.append(
+                        text.decode(errors="replace") if isinstance(text, bytes) else str(text)
+                    )
+                elif rid == REP_REPORT and frame[1] == "error":
+                    text = frame[2]
+                    self._fail(
+                        text.decode(errors="replace") if isinstance(text, bytes) else str(text),
+                        frame[4],
+                    )
+        if eof and not self._closed and not self._dead:
+            # Every writer of the back pipe is gone: the I/O process has exited.
+            self._fail(f"the recorder process {_exit_text(self._proc.exitcode)}")
+            self._dead = True
 
     def _frames(self) -> list[tuple[int, str, bytes, bool, int]]:
         buf, frames, pos = self._cmd_buf, [], 0
@@ -340,33 +449,90 @@ class ProcessSink:
             self._proc.join(5.0)
 
     def close(self, timeout_s: float = 30.0) -> None:
-        """Send what is left, let the I/O process finish the log, wait for it."""
+        """Send what is left, let the I/O process finish the log, wait for it.
+
+        :class:`SinkError` if the recorder failed at any time (the reason of :meth:`check`),
+        did not finish in time, or exited with an error."""
         if self._closed:
             return
-        self._closed = True
         try:
             self.flush()
-            if self._proc.is_alive():
+            if self._proc.is_alive() and not self._dead:
                 self._drain(block=True)
         except SinkError:
             pass
         finally:
+            self._closed = True
             self._w_conn.close()
         self._proc.join(timeout_s)
+        hint = (
+            f"what was written reads; `rig log recover {self.log_path}` makes a finished copy"
+            if self.log_path is not None
+            else ""
+        )
         if self._cmd_conn is not None:
             with contextlib.suppress(OSError):
+                self._read_back()  # a report it made while finishing the log
                 self._cmd_conn.close()
         if self._proc.is_alive():
             self._proc.kill()
             self._proc.join(5.0)
-            raise SinkError("the recorder process did not finish in time; the log may be truncated")
+            raise SinkError(
+                "the recorder process did not finish in time; the log may be truncated", hint=hint
+            )
+        if self.failure is not None:
+            raise SinkError(self.failure, hint=hint)
         if self._proc.exitcode not in (0, None):
-            raise SinkError(f"the recorder process exited with code {self._proc.exitcode}")
+            raise SinkError(
+                f"the recorder process exited with code {self._proc.exitcode}", hint=hint
+            )
+
+
+class _QueryTap:
+    """A command query as the command server sees it: a reply to a query that was not handed
+    to the loop (the server refused it itself) is reported to the loop, to be logged."""
+
+    __slots__ = ("_bridge", "_query", "forwarded")
+
+    def __init__(self, query: Any, bridge: _Bridge) -> None:
+        self._query = query
+        self._bridge = bridge
+        self.forwarded = False
+
+    def reply(self, key: Any, payload: Any, *args: Any, **kwargs: Any) -> Any:
+        if not self.forwarded:
+            self._bridge.refused(payload)
+        return self._query.reply(key, payload, *args, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._query, name)
+
+
+class _TappedSession:
+    """The Zenoh session handed to the command server: command queryables get a
+    :class:`_QueryTap` around each query (everything else is the session itself)."""
+
+    def __init__(self, session: Any, bridge: _Bridge) -> None:
+        self._session = session
+        self._bridge = bridge
+
+    def declare_queryable(self, key: str, handler: Any, *args: Any, **kwargs: Any) -> Any:
+        if "/cmd/" in str(key):
+            bridge = self._bridge
+
+            def tapped(query: Any) -> None:
+                bridge.serve(query, handler)
+
+            return self._session.declare_queryable(key, tapped, *args, **kwargs)
+        return self._session.declare_queryable(key, handler, *args, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._session, name)
 
 
 class _Bridge:
     """The I/O process's side of the bus: the session, the publisher, the command server and
-    the command pipe to the control process."""
+    the back pipe to the control process."""
 
     def __init__(self, cfg: BusConfig, rig_id: str, cmd_fd: int) -> None:
         from rig import bus, messages
@@ -378,13 +544,17 @@ class _Bridge:
         self._pending: dict[int, Future[bytes]] = {}
         self._next_id = 1
         self._status: tuple[dict[str, Any], float] | None = None
+        self._tls = threading.local()
+        self._refusal_tokens = REFUSAL_EVENTS_PER_S
+        self._refusal_t = time.monotonic()
+        self._refusals_unlogged = 0
         self.session = bus.open_session(cfg, role="rig")
         try:
             self.publisher: TelemetryPublisher = bus.TelemetryPublisher(
                 self.session, rig_id, cfg.telemetry_rate_hz
             )
             self.server: CommandServer = bus.CommandServer(
-                self.session,
+                _TappedSession(self.session, self),  # type: ignore[arg-type]
                 rig_id,
                 self._handle,
                 self._status_now,
@@ -397,8 +567,51 @@ class _Bridge:
         self._reject = bus.reject
         self.telemetry_rate_hz = cfg.telemetry_rate_hz
 
+    # Zenoh threads: a command query, through the server, with its tap.
+    def serve(self, query: Any, handler: Callable[[Any], None]) -> None:
+        tap = _QueryTap(query, self)
+        self._tls.tap = tap
+        try:
+            handler(tap)
+        finally:
+            self._tls.tap = None
+
+    def refused(self, reply: Any) -> None:
+        """The server answered a query itself: if it refused it, tell the loop (rate-capped)."""
+        try:
+            data = reply if isinstance(reply, bytes) else bytes(reply)
+            rep = msgspec.json.decode(data)
+            if not isinstance(rep, dict) or rep.get("accepted", True):
+                return
+            reason = str(rep.get("reason", "refused"))
+        except Exception:  # never into Zenoh's thread
+            return
+        with self._lock:
+            now = time.monotonic()
+            self._refusal_tokens = min(
+                REFUSAL_EVENTS_PER_S,
+                self._refusal_tokens + (now - self._refusal_t) * REFUSAL_EVENTS_PER_S,
+            )
+            self._refusal_t = now
+            if self._refusal_tokens < 1.0:
+                self._refusals_unlogged += 1
+                return
+            self._refusal_tokens -= 1.0
+            if self._refusals_unlogged:
+                reason += f" (and {self._refusals_unlogged} more refusals not logged)"
+                self._refusals_unlogged = 0
+            frame = marshal.dumps(
+                (REP_REFUSED, str(rep.get("command", "?")), reason.encode(), False,
+                 time.monotonic_ns())
+            )  # fmt: skip
+            self._out += _LEN.pack(len(frame)) + frame
+            self._drain_locked()
+
     # Zenoh thread: forward an admitted command to the control process.
     def _handle(self, name: str, payload: bytes, authenticated: bool) -> Future[bytes]:
+        tap = getattr(self._tls, "tap", None)
+        if tap is not None:
+            tap.forwarded = True  # the loop answers it (and logs a refusal itself)
         fut: Future[bytes] = Future()
         with self._lock:
             if len(self._out) > _CMD_BACKLOG_BYTES:
@@ -429,6 +642,12 @@ class _Bridge:
                 self._out.clear()
                 return
             del self._out[:n]
+
+    def send(self, frame: bytes) -> None:
+        """A framed record for the control process, after what is queued already."""
+        with self._lock:
+            self._out += frame
+            self._drain_locked()
 
     def drain(self) -> None:
         if self._out:
@@ -476,10 +695,53 @@ class _Bridge:
             self.session.close()
 
 
+def _report_frame(kind: str, text: str) -> bytes:
+    frame = marshal.dumps((REP_REPORT, kind, text.encode(), False, time.monotonic_ns()))
+    return _LEN.pack(len(frame)) + frame
+
+
 def _report(fd: int, kind: str, text: str) -> None:
-    frame = marshal.dumps((-1, kind, text.encode(), False, 0))
+    """A report on the back pipe while no bridge writes to it (else :meth:`_Bridge.send`)."""
     with contextlib.suppress(OSError):
-        os.write(fd, _LEN.pack(len(frame)) + frame)
+        os.write(fd, _report_frame(kind, text))
+
+
+_DISK_ERRORS = {
+    errno.ENOSPC: "the disk is full",
+    errno.EFBIG: "the file size limit is reached",
+    errno.EDQUOT: "the disk quota is used up",
+    errno.EROFS: "the file system is read-only",
+    errno.EIO: "the disk reports an I/O error",
+}
+
+
+def _write_error(path: str, err: OSError) -> str:
+    """One line on a failed log write, naming the disk's condition."""
+    what = _DISK_ERRORS.get(err.errno or 0, "")
+    name = errno.errorcode.get(err.errno or 0, "")
+    text = err.strerror or str(err)
+    return (
+        f"log write to disk failed: {path}: {text}"
+        + (f" [{name}]" if name else "")
+        + (f" ({what})" if what else "")
+        + "; the log ends there"
+    )
+
+
+def _limit_file_size() -> None:
+    """A file size limit makes writes fail with EFBIG instead of killing us with SIGXFSZ;
+    ``FLOWRIG_IO_FSIZE_LIMIT_BYTES`` sets one (a full disk at that size)."""
+    import resource
+
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    value = os.environ.get(FSIZE_LIMIT_ENV, "").strip()
+    if not value:
+        return
+    limit = int(value)
+    _soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    if hard != resource.RLIM_INFINITY:
+        limit = min(limit, hard)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, hard))
 
 
 def _io_main(
@@ -502,15 +764,17 @@ def _io_main(
     # and the recorder must outlive it long enough to finish the file.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    _limit_file_size()
     from rig.messages import StateMsg, encode
     from rig.recorder import Recorder, frame_transform_json
 
     fd = conn.fileno()
     os.set_blocking(fd, True)
     bridge: _Bridge | None = None
-    if bus_cfg is not None:
-        cmd_fd = cmd_conn.fileno()
+    cmd_fd = cmd_conn.fileno() if cmd_conn is not None else -1
+    if cmd_fd >= 0:
         os.set_blocking(cmd_fd, False)
+    if bus_cfg is not None:
         try:
             bridge = _Bridge(bus_cfg, rig_id, cmd_fd)
         except Exception as err:
@@ -520,11 +784,30 @@ def _io_main(
             conn.close()
             sys.exit(3)
         _report(cmd_fd, "ready", "")
-    recorder = (
-        Recorder(Path(log_path), chunk_size=chunk_size, metadata=metadata, attachments=attachments)
-        if log_path
-        else None
-    )
+    recorder: Recorder | None = None
+    failed = False
+
+    def write_failed(err: OSError) -> None:
+        # Stop recording (the file keeps what reached it), go on publishing and serving, and
+        # tell the control process, which stops the motors.
+        nonlocal recorder, failed
+        failed = True
+        if recorder is not None:
+            recorder.abort()
+        recorder = None
+        text = _write_error(str(log_path), err)
+        if bridge is not None:
+            bridge.send(_report_frame("error", text))
+        else:
+            _report(cmd_fd, "error", text)
+
+    if log_path:
+        try:
+            recorder = Recorder(
+                Path(log_path), chunk_size=chunk_size, metadata=metadata, attachments=attachments
+            )
+        except OSError as err:
+            write_failed(err)
     topics: dict[int, tuple[str, type[Any], type[Any]]] = {}
     buf = bytearray()
     try:
@@ -553,9 +836,12 @@ def _io_main(
                         data = encode(msg)
                         if recorder is not None:
                             lt = t_ns + log_time_offset_ns
-                            recorder.write_encoded(topic, cls, data, lt)
-                            if cls is StateMsg:
-                                recorder.write_transform(frame_transform_json(msg, lt), lt)
+                            try:
+                                recorder.write_encoded(topic, cls, data, lt)
+                                if cls is StateMsg:
+                                    recorder.write_transform(frame_transform_json(msg, lt), lt)
+                            except OSError as err:
+                                write_failed(err)
                         if bridge is not None:
                             bridge.publish(topic, cls, msg, data, t_ns)
                     elif kind == REC_DECLARE:
@@ -578,13 +864,18 @@ def _io_main(
     finally:
         try:
             if recorder is not None:
-                recorder.close()
+                try:
+                    recorder.close()
+                except OSError as err:  # the disk filled up with the summary
+                    write_failed(err)
         finally:
             if bridge is not None:
                 bridge.close()
             conn.close()
             if cmd_conn is not None:
                 cmd_conn.close()
+    if failed:
+        sys.exit(1)
 
 
 __all__ = ["InlineSink", "ProcessSink", "Sink", "SinkError"]

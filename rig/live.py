@@ -4,7 +4,9 @@ A tick is driven by the arrival of an IMU sample, not by a timer. If no sample a
 the supervisor's IMU timeout, the motors are stopped (FAILSAFE) and the loop keeps waiting,
 commanding stop at the timeout rate, so the ESCs hear a stop whatever happens. Commands from
 the bus are applied between ticks. SIGINT and SIGTERM stop the motors, close the log and end
-the run; so does any unhandled error. The motors are stopped on every way out.
+the run; so does any unhandled error, and so does a recorder that fails (its process dies or
+cannot write the log: data would be lost without a trace), as FAILSAFE with the reason. The
+motors are stopped on every way out.
 """
 
 from __future__ import annotations
@@ -48,12 +50,17 @@ class LiveRunner:
         reply: Callable[[int, bytes], None] | None = None,
         on_tick: Callable[[LiveRunner], None] | None = None,
         status: Callable[[dict[str, Any]], None] | None = None,
+        refusals: Callable[[], list[str]] | None = None,
     ) -> None:
         self.loop = loop
         self.commands = commands
         self.reply = reply
         self.on_tick = on_tick
         self.status = status
+        self.refusals = refusals
+        """Commands the bus refused before they reached the loop: each is logged as an event."""
+        self.sink_failure: str | None = None
+        """Set when the recorder failed: what happened and when (the run then ends)."""
         self._stop_reason = ""
         self._stop = asyncio.Event()
         self.ticks = 0
@@ -81,7 +88,27 @@ class LiveRunner:
             rep = self.loop.handle_command(name, payload, self._now_s())
             if self.reply is not None:
                 self.reply(req, encode_reply(rep))
+        if self.refusals is not None:
+            for reason in self.refusals():
+                self.loop.supervisor.reject(self._now_s(), f"refused by the bus: {reason}")
         self._push_status()
+
+    def _check_sink(self, check: Callable[[], str | None]) -> None:
+        """A recorder that failed: FAILSAFE with the reason, motors stopped, end of the run."""
+        why = check()
+        if why is None or self.sink_failure is not None:
+            return
+        loop = self.loop
+        now = self._now_s()
+        t_ns = getattr(loop.sink, "failure_ns", None)
+        t_fail = loop.t_s(t_ns) if isinstance(t_ns, int) else now
+        self.sink_failure = f"the log stopped at t = {t_fail:.3f} s: {why}"
+        loop.supervisor.failsafe(
+            now, f"recorder failed at t = {t_fail:.3f} s: {why}; data is not being recorded"
+        )
+        loop.escs.stop()
+        loop.flush_events(loop.clock.now_ns())
+        self.request_stop(f"recorder failed: {why}")
 
     def _push_status(self, force: bool = False) -> None:
         if self.status is None:
@@ -123,6 +150,7 @@ class LiveRunner:
         loop = self.loop
         sup = loop.supervisor
         timeout = sup.limits.imu_timeout_s
+        check_sink: Callable[[], str | None] | None = getattr(loop.sink, "check", None)
         wall0 = time.monotonic()
         # A full collection of the interpreter's startup objects can pause for milliseconds;
         # freeze what exists now and make full collections rare (the tick's garbage is freed
@@ -148,6 +176,8 @@ class LiveRunner:
                         )
                     loop.escs.stop()
                     loop.flush_events(loop.clock.now_ns())
+                    if check_sink is not None:
+                        self._check_sink(check_sink)
                     self._service_commands()
                     continue
                 except DriverIOError as err:
@@ -159,6 +189,8 @@ class LiveRunner:
                     continue
                 loop.process(imu)
                 self.ticks += 1
+                if check_sink is not None:
+                    self._check_sink(check_sink)
                 self._service_commands()
                 if self.on_tick is not None:
                     self.on_tick(self)

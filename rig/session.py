@@ -33,6 +33,7 @@ from rig.calibration import calibration_path, load_calibration, offsets_for
 from rig.config import DevicesConfig, DeviceSpec, RigConfig, load_config
 from rig.dryrun import build_stand, build_twins, feedforward_for, open_sink, probe_models
 from rig.faults import FaultInjector
+from rig.iosink import SinkError
 from rig.live import LiveResult, LiveRunner
 from rig.preflight import preflight
 from rig.runtime import Loop, build_devices
@@ -215,11 +216,13 @@ class AutoPilot:
             len(session.cfg.probe), replace(session.cfg.estimator, zero_window_s=0.8 * warmup_s)
         )
         self._seen: dict[int, int] = {}
-        self._t0 = time.monotonic()
+        self._t0: float | None = None  # the first tick: opening the devices can take a while
 
     def __call__(self, runner: LiveRunner) -> None:
         loop = self.s.loop
         now = time.monotonic()
+        if self._t0 is None:
+            self._t0 = now
         if self.phase == "zeroing":
             for p in loop.probes.latest():
                 if p is not None and self._seen.get(p.probe) != p.seq:
@@ -306,6 +309,7 @@ class Session:
                 self.loop,
                 commands=sink.poll_commands,
                 reply=sink.reply,
+                refusals=sink.poll_refusals,
                 status=lambda d: sink.set_status(
                     {
                         **d,
@@ -319,12 +323,21 @@ class Session:
         return LiveRunner(self.loop)
 
     async def run(self, runner: LiveRunner, max_duration_s: float = math.inf) -> LiveResult:
+        """Run to the end; :class:`~rig.iosink.SinkError` if the recorder failed (the run
+        then ended early, in FAILSAFE, and the message says when the log stopped)."""
         try:
             async with self.imu, self.probes, self.escs:
                 return await runner.run(max_duration_s=max_duration_s)
         finally:
             if self.sink is not None:
-                self.sink.close()
+                try:
+                    self.sink.close()
+                except SinkError as err:
+                    if runner.sink_failure is None:
+                        raise
+                    raise SinkError(
+                        f"{runner.sink_failure}; motors stopped (FAILSAFE)", hint=err.hint
+                    ) from err
 
 
 async def realtime_dry_run(
