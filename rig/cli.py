@@ -180,6 +180,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     p.set_defaults(func=cmd_replay)
 
+    p = sub.add_parser(
+        "soak", help="long lockstep dry run with gusts and faults: gaps, memory growth, leaks"
+    )
+    _common(p)
+    p.add_argument(
+        "--duration", type=float, default=3600.0, metavar="S", help="simulated seconds (3600)"
+    )
+    p.add_argument("--seed", type=int, default=1, help="seed of the faults and the stand (1)")
+    p.add_argument(
+        "--log", metavar="PATH", help="MCAP log path (default: log.dir/<id>-soak-<time>.mcap)"
+    )
+    p.add_argument("--out", metavar="FILE.md", help="write the report as markdown")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.set_defaults(func=cmd_soak)
+
     p = sub.add_parser("experiment", help="run a matrix of scenario variants across the cores")
     _common(p)
     p.add_argument("file", metavar="FILE", help="experiment TOML (base scenario + [matrix])")
@@ -188,6 +204,24 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=cmd_experiment)
+
+    p = sub.add_parser(
+        "campaign", help="inject every fault on purpose; measure the outcome; write the table"
+    )
+    _common(p)
+    p.add_argument(
+        "--out",
+        metavar="FILE.md",
+        default="docs/fault-campaign.md",
+        help="the Markdown table (docs/fault-campaign.md); - for stdout only",
+    )
+    p.add_argument("--only", metavar="TEXT", help="only the cases whose name contains TEXT")
+    p.add_argument("--keep-logs", metavar="DIR", help="keep each case's log in DIR")
+    p.add_argument(
+        "--no-process", action="store_true", help="in-loop cases only (no signals, disk, Zenoh)"
+    )
+    p.add_argument("--json", action="store_true", help="also print the results as JSON")
+    p.set_defaults(func=cmd_campaign)
 
     p = sub.add_parser("devices", help="open every configured device: rate, health, last sample")
     _common(p)
@@ -386,6 +420,18 @@ def cmd_replay(args: argparse.Namespace) -> int:
             f"wall time             {res['wall_s']:.2f} s ({res['realtime_factor']:.1f}x real time)"
         )
     return EXIT_OK
+
+
+def cmd_campaign(args: argparse.Namespace) -> int:
+    from rig.campaign import cmd_campaign as campaign
+
+    return campaign(args)
+
+
+def cmd_soak(args: argparse.Namespace) -> int:
+    from rig.soak import cmd_soak as soak
+
+    return soak(args)
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
