@@ -647,8 +647,12 @@ class CommandServer:
         max_payload_bytes: int = commands.MAX_PAYLOAD_BYTES,
         max_in_flight: int = 64,
         clock: Callable[[], float] = time.monotonic,
+        on_refused: Callable[[str, str], None] | None = None,
     ) -> None:
         self.rig_id = _check_chunk("rig_id", rig_id)
+        self.on_refused = on_refused
+        """``on_refused(name, reason)`` for each command the server refuses itself (the
+        handler never saw it), e.g. to log it; called on a Zenoh thread, must not block."""
         self._prefix = f"rig/{rig_id}/cmd/"
         self._handler = handler
         self._status = status
@@ -701,44 +705,39 @@ class CommandServer:
         if not _CMD_NAME.match(name):
             # A wildcard query (rig/**, rig/*/cmd/arm) slips past ACL rules, which only cover
             # the keys they include: commands need their literal key.
-            self._reply(
+            self._refuse(
                 query,
                 self._prefix + "_",
-                reject(
-                    name or "?", f"give the command's literal key {self._prefix}<name>, got {key!r}"
-                ),
+                name or "?",
+                f"give the command's literal key {self._prefix}<name>, got {key!r}",
             )
             return
         z = query.payload
         payload = z.to_bytes() if z is not None else b""
         if len(payload) > self.max_payload_bytes:
-            self._reply(
+            self._refuse(
                 query,
                 key,
-                reject(
-                    name,
-                    f"{name}: payload of {len(payload)} bytes exceeds {self.max_payload_bytes}",
-                ),
+                name,
+                f"{name}: payload of {len(payload)} bytes exceeds {self.max_payload_bytes}",
             )
             return
         if payload.strip():
             try:
                 obj = msgspec.json.decode(payload)
             except msgspec.DecodeError as err:
-                self._reply(query, key, reject(name, f"{name}: payload is not valid JSON ({err})"))
+                self._refuse(query, key, name, f"{name}: payload is not valid JSON ({err})")
                 return
             if not isinstance(obj, dict):
-                self._reply(query, key, reject(name, f"{name}: payload must be a JSON object"))
+                self._refuse(query, key, name, f"{name}: payload must be a JSON object")
                 return
         if name != "estop" and not self._bucket.take():
-            self._reply(
+            self._refuse(
                 query,
                 key,
-                reject(
-                    name,
-                    f"rate limit: at most {self.rate_limit_hz:g} commands per second "
-                    "(estop is never limited)",
-                ),
+                name,
+                f"rate limit: at most {self.rate_limit_hz:g} commands per second "
+                "(estop is never limited)",
             )
             return
         with self._lock:
@@ -748,7 +747,7 @@ class CommandServer:
                 busy = False
                 self._in_flight += 1
         if busy:
-            self._reply(query, key, reject(name, "rig busy: too many unanswered commands"))
+            self._refuse(query, key, name, "rig busy: too many unanswered commands")
             return
         try:
             result = self._handler(name, payload, self.require_auth)
@@ -762,6 +761,14 @@ class CommandServer:
         else:
             self._done()
             self._reply(query, key, result)
+
+    def _refuse(self, query: zenoh.Query, key: str, name: str, reason: str) -> None:
+        if self.on_refused is not None:
+            try:
+                self.on_refused(name, reason)
+            except Exception:  # never into Zenoh's thread
+                self.counts["errors"] += 1
+        self._reply(query, key, reject(name, reason))
 
     def _defer(self, query: zenoh.Query, key: str, name: str, fut: Future[bytes]) -> None:
         deadline = time.monotonic() + self.reply_timeout_s

@@ -488,48 +488,6 @@ class ProcessSink:
             )
 
 
-class _QueryTap:
-    """A command query as the command server sees it: a reply to a query that was not handed
-    to the loop (the server refused it itself) is reported to the loop, to be logged."""
-
-    __slots__ = ("_bridge", "_query", "forwarded")
-
-    def __init__(self, query: Any, bridge: _Bridge) -> None:
-        self._query = query
-        self._bridge = bridge
-        self.forwarded = False
-
-    def reply(self, key: Any, payload: Any, *args: Any, **kwargs: Any) -> Any:
-        if not self.forwarded:
-            self._bridge.refused(payload)
-        return self._query.reply(key, payload, *args, **kwargs)
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._query, name)
-
-
-class _TappedSession:
-    """The Zenoh session handed to the command server: command queryables get a
-    :class:`_QueryTap` around each query (everything else is the session itself)."""
-
-    def __init__(self, session: Any, bridge: _Bridge) -> None:
-        self._session = session
-        self._bridge = bridge
-
-    def declare_queryable(self, key: str, handler: Any, *args: Any, **kwargs: Any) -> Any:
-        if "/cmd/" in str(key):
-            bridge = self._bridge
-
-            def tapped(query: Any) -> None:
-                bridge.serve(query, handler)
-
-            return self._session.declare_queryable(key, tapped, *args, **kwargs)
-        return self._session.declare_queryable(key, handler, *args, **kwargs)
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._session, name)
-
-
 class _Bridge:
     """The I/O process's side of the bus: the session, the publisher, the command server and
     the back pipe to the control process."""
@@ -544,7 +502,6 @@ class _Bridge:
         self._pending: dict[int, Future[bytes]] = {}
         self._next_id = 1
         self._status: tuple[dict[str, Any], float] | None = None
-        self._tls = threading.local()
         self._refusal_tokens = REFUSAL_EVENTS_PER_S
         self._refusal_t = time.monotonic()
         self._refusals_unlogged = 0
@@ -554,12 +511,13 @@ class _Bridge:
                 self.session, rig_id, cfg.telemetry_rate_hz
             )
             self.server: CommandServer = bus.CommandServer(
-                _TappedSession(self.session, self),  # type: ignore[arg-type]
+                self.session,
                 rig_id,
                 self._handle,
                 self._status_now,
                 require_auth=cfg.commands_require_auth,
                 rate_limit_hz=cfg.command_rate_limit_hz,
+                on_refused=self.refused,
             )
         except BaseException:
             self.session.close()
@@ -567,25 +525,10 @@ class _Bridge:
         self._reject = bus.reject
         self.telemetry_rate_hz = cfg.telemetry_rate_hz
 
-    # Zenoh threads: a command query, through the server, with its tap.
-    def serve(self, query: Any, handler: Callable[[Any], None]) -> None:
-        tap = _QueryTap(query, self)
-        self._tls.tap = tap
-        try:
-            handler(tap)
-        finally:
-            self._tls.tap = None
-
-    def refused(self, reply: Any) -> None:
-        """The server answered a query itself: if it refused it, tell the loop (rate-capped)."""
-        try:
-            data = reply if isinstance(reply, bytes) else bytes(reply)
-            rep = msgspec.json.decode(data)
-            if not isinstance(rep, dict) or rep.get("accepted", True):
-                return
-            reason = str(rep.get("reason", "refused"))
-        except Exception:  # never into Zenoh's thread
-            return
+    # Zenoh threads: a command the server refused itself (the loop never saw it).
+    def refused(self, name: str, reason: str) -> None:
+        """Tell the loop, to be logged as an event (at most REFUSAL_EVENTS_PER_S a second;
+        the rest are counted into the next one)."""
         with self._lock:
             now = time.monotonic()
             self._refusal_tokens = min(
@@ -600,18 +543,12 @@ class _Bridge:
             if self._refusals_unlogged:
                 reason += f" (and {self._refusals_unlogged} more refusals not logged)"
                 self._refusals_unlogged = 0
-            frame = marshal.dumps(
-                (REP_REFUSED, str(rep.get("command", "?")), reason.encode(), False,
-                 time.monotonic_ns())
-            )  # fmt: skip
+            frame = marshal.dumps((REP_REFUSED, name, reason.encode(), False, time.monotonic_ns()))
             self._out += _LEN.pack(len(frame)) + frame
             self._drain_locked()
 
     # Zenoh thread: forward an admitted command to the control process.
     def _handle(self, name: str, payload: bytes, authenticated: bool) -> Future[bytes]:
-        tap = getattr(self._tls, "tap", None)
-        if tap is not None:
-            tap.forwarded = True  # the loop answers it (and logs a refusal itself)
         fut: Future[bytes] = Future()
         with self._lock:
             if len(self._out) > _CMD_BACKLOG_BYTES:

@@ -342,7 +342,11 @@ def test_processsink_reports_a_bus_that_cannot_open(tmp_path: Path) -> None:
 
 def test_command_round_trip_and_rejections() -> None:
     cfg = local_cfg()
-    with serving(cfg) as (_, server, seen), RigClient(cfg, RIG) as client:
+    refused: list[tuple[str, str]] = []
+    with (
+        serving(cfg, on_refused=lambda n, r: refused.append((n, r))) as (_, server, seen),
+        RigClient(cfg, RIG) as client,
+    ):
         ok = client.command("arm", {"confirm": True})
         assert ok == CommandReply("arm", True, "ok", "DISARMED")
         assert seen == [("arm", False)]  # no ACL: the peer is not identified
@@ -376,14 +380,22 @@ def test_command_round_trip_and_rejections() -> None:
         assert status["commands_require_auth"] is False and status["format_version"] == 1
         assert [n for n, _ in seen] == ["arm", "warp", "nudge", "setpoint"]
         assert server.counts["accepted"] == 1
+        # what the server refused itself (the handler refused the rest) is told, once each
+        assert [n for n, _ in refused] == ["arm", "arm", "estop", "*"]
+        assert "not valid JSON" in refused[0][1] and "literal key" in refused[3][1]
 
 
 def test_rate_limit_rejects_excess_but_never_estop() -> None:
     cfg = local_cfg(command_rate_limit_hz=5.0)
-    with serving(cfg, clock=lambda: 100.0) as _, RigClient(cfg, RIG) as client:
+    refused: list[tuple[str, str]] = []
+    with (
+        serving(cfg, clock=lambda: 100.0, on_refused=lambda n, r: refused.append((n, r))) as _,
+        RigClient(cfg, RIG) as client,
+    ):
         replies = [client.command("disarm") for _ in range(8)]
         assert [r.accepted for r in replies] == [True] * 5 + [False] * 3
         assert "rate limit: at most 5 commands per second" in replies[-1].reason
+        assert [n for n, _ in refused] == ["disarm"] * 3
         assert all(client.command("estop", {"source": "test"}).accepted for _ in range(3))
 
 
