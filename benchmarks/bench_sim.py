@@ -10,8 +10,17 @@ Measured side by side in one run, all at a 1 kHz step:
   ``pip install rotorpy``): ``Multirotor.step(state, control, t_step)`` with a constant
   ``cmd_motor_speeds`` control (its default solve_ivp RK45 integrator, aero on, Crazyflie
   parameters) and ``SE3Control.update`` on a hover trajectory;
+* the compiled single stand ``sim.fast.FastStand`` (numba; the same closed loop as the first
+  item, checked against it in tests/test_fast.py), timed after its kernels are loaded and warmed
+  up: ``FastStand.step`` (one closed-loop step per Python call, as rotorpy's step is called) and
+  ``FastStand.run`` (the step loop inside the kernel); also what importing ``sim.fast`` costs
+  with numba's cache and cold (a subprocess with an empty ``NUMBA_CACHE_DIR``);
 * ``sim.batch.BatchStand.step`` (controller + rotors + plant) at N = 1, 100, 1000, in rotor-steps
   per second (N x 4 per step) against the 5M/s target.
+
+Ratios are rotorpy's closed-loop step time (``Multirotor.step`` + ``SE3Control.update``) over
+ours, against the 100x target. Without numba (``pip install 'flowrig[fast]'``) the compiled
+figures are reported as not measured.
 
 Set ``FLOWRIG_BENCH_ROTORPY=0`` to skip rotorpy (no venv is created then).
 """
@@ -23,6 +32,7 @@ import math
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -168,6 +178,82 @@ def _single_stand() -> tuple[Stand, Callable[[], None], dict[str, Callable[[], o
     return stand, full, parts
 
 
+# --- compiled single stand ---------------------------------------------------------------------
+
+# Runs in a subprocess with an empty numba cache: the cost of the first import ever.
+_COLD_COMPILE_SCRIPT = r"""
+import time
+import numba, sim.stand, control.geometric, sim.wind  # imported first: not compile time
+t0 = time.perf_counter()
+import sim.fast
+print(time.perf_counter() - t0)
+"""
+
+
+def _cold_compile_s() -> tuple[float | None, str]:
+    """Seconds to import sim.fast with an empty numba cache (compiles every kernel)."""
+    with tempfile.TemporaryDirectory(prefix="flowrig-numba-") as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        try:
+            r = subprocess.run(
+                [sys.executable, "-c", _COLD_COMPILE_SCRIPT],
+                capture_output=True,
+                text=True,
+                timeout=600,
+                check=False,
+                env=env,
+            )
+        except (OSError, subprocess.TimeoutExpired) as err:
+            return None, str(err)
+    if r.returncode != 0:
+        return None, (r.stdout + r.stderr).strip()[-300:]
+    return float(r.stdout.strip().splitlines()[-1]), ""
+
+
+def bench_compiled() -> tuple[list[str], float | None, float | None]:
+    """Report lines, and the time per step [s] of FastStand.step and FastStand.run."""
+    t0 = time.perf_counter()
+    try:
+        import numba
+    except ImportError as err:
+        return (
+            [f"compiled single stand: NOT MEASURED: {err} (pip install 'flowrig[fast]')"],
+            None,
+            None,
+        )
+    t_numba = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    from sim.fast import FastStand
+
+    t_import = time.perf_counter() - t0
+    p = StandParams()
+    wind = build_wind(
+        WindConfig(steady=SteadyWind((5.0, 0.0, 0.0))), np.random.default_rng(0), 10.0
+    )
+    fast = FastStand(p, InitialCondition((1.0, 1.0, 0.0, 10.0), (0.5, -0.2, 0.1)), wind=wind)
+    n_run = 10000
+
+    def one() -> None:
+        fast.step(DT_S)
+
+    def block() -> None:
+        fast.run(n_run, DT_S, record=False)
+
+    step_s = _best_per_call(one, 20000)
+    run_s = _best_per_call(block, 3) / n_run
+    cold, why = _cold_compile_s()
+    lines = [
+        f"compiled single stand, sim.fast.FastStand (numba {numba.__version__}), same case:",
+        f"  {'import numba':<58} {t_numba:9.2f} s",
+        f"  {'import sim.fast (kernels loaded from numba cache)':<58} {t_import:9.2f} s",
+        f"  {'import sim.fast, cold (empty NUMBA_CACHE_DIR: compile)':<58} "
+        + (f"{cold:9.2f} s" if cold is not None else f"NOT MEASURED: {why}"),
+        _line("FastStand.step: one closed-loop step per Python call", step_s),
+        _line(f"FastStand.run({n_run}): per step, loop inside the kernel", run_s),
+    ]
+    return lines, step_s, run_s
+
+
 # --- rotorpy ------------------------------------------------------------------------------------
 
 
@@ -261,6 +347,10 @@ def bench_batch(sizes: tuple[int, ...] = (1, 100, 1000)) -> tuple[list[str], lis
 # --- the suite ----------------------------------------------------------------------------------
 
 
+def _verdict(ratio: float) -> str:
+    return "met" if ratio >= RATIO_TARGET else "NOT met"
+
+
 def run() -> list[str]:
     stand, full, parts = _single_stand()
     lines = [
@@ -272,6 +362,8 @@ def run() -> list[str]:
     advance = _best_per_call(lambda: stand.advance(DT_S), 3000)
     lines.append(_line("full step: control_step + command_thrust + advance", ours))
 
+    compiled_lines, fast_step, fast_run = bench_compiled()
+    lines.extend(compiled_lines)
     batch_lines, batch_per_step = bench_batch()
     rp, how = _rotorpy_timing()
     if rp is None:
@@ -289,18 +381,41 @@ def run() -> list[str]:
         lines.append(_line("Multirotor.step, const. cmd_motor_speeds, 5 m/s wind", windy))
         lines.append(_line("SE3Control.update, HoverTraj", update_s, "calls/s"))
         lines.append(_line("step (faster of the two) + update", step_s + update_s))
-        ratio = (step_s + update_s) / ours
+        rp_loop = step_s + update_s
         lines.append(
-            f"ratio, closed loop (rotorpy step + update) / (our full step): {ratio:7.1f}x"
-            f"   (target {RATIO_TARGET:.0f}x: {'met' if ratio >= RATIO_TARGET else 'NOT met'})"
+            f"closed loop at 1 kHz, side by side (ratio = rotorpy step + update / ours; "
+            f"target {RATIO_TARGET:.0f}x):"
         )
+        rows: list[tuple[str, float | None]] = [
+            ("rotorpy: Multirotor.step + SE3Control.update", rp_loop),
+            ("pure Python: control_step + command_thrust + advance", ours),
+            ("compiled: FastStand.step (per Python call)", fast_step),
+            ("compiled: FastStand.run (loop in the kernel)", fast_run),
+        ]
+        for name, per in rows:
+            if per is None:
+                lines.append(f"  {name:<54} NOT MEASURED (numba missing)")
+                continue
+            ratio = rp_loop / per
+            tail = "" if per == rp_loop else f"  {ratio:8.1f}x  {_verdict(ratio)}"
+            lines.append(f"  {name:<54} {per * 1e6:9.2f} us {1.0 / per:12,.0f} steps/s{tail}")
+        lines.append(
+            f"ratio, closed loop (rotorpy step + update) / (our full step): {rp_loop / ours:7.1f}x"
+            f"   (target {RATIO_TARGET:.0f}x: {_verdict(rp_loop / ours)})"
+        )
+        if fast_step is not None:
+            lines.append(
+                f"ratio, closed loop (rotorpy step + update) / (FastStand.step):  "
+                f"{rp_loop / fast_step:7.1f}x   (target {RATIO_TARGET:.0f}x: "
+                f"{_verdict(rp_loop / fast_step)})"
+            )
         lines.append(
             f"ratio, plant only (Multirotor.step / Stand.advance):            "
             f"{step_s / advance:7.1f}x"
         )
         lines.append(
             f"ratio, per stand-step, batched N = 1000 (rotorpy step + update) / "
-            f"(BatchStand.step / 1000): {(step_s + update_s) / (batch_per_step[-1] / 1000):,.0f}x"
+            f"(BatchStand.step / 1000): {rp_loop / (batch_per_step[-1] / 1000):,.0f}x"
         )
     lines.extend(batch_lines)
     return lines
