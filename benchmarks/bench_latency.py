@@ -4,8 +4,10 @@
 800 Hz) and an SLCAN pty (DroneCAN), recording and the I/O process on. For every tick the log
 holds the time from the IMU frame being complete to the ESC command being handed to the CAN
 bus; this prints p50/p99/max and the missed IMU samples, idle and with one CPU-bound process
-beside it. FLOWRIG_BENCH_LATENCY_S sets the length of each run (default 60 s; the target is
-stated over 600 s).
+beside it, each with ordinary scheduling and with ``loop.realtime_priority = 50`` (SCHED_FIFO
+for the rig and the twin; skipped with a note where the system refuses it), side by side.
+FLOWRIG_BENCH_LATENCY_S sets the length of each run (default 60 s; the target is stated over
+600 s); FLOWRIG_BENCH_LATENCY_PRIORITIES the priorities to run (default "0,50").
 """
 
 from __future__ import annotations
@@ -25,9 +27,11 @@ def _pct(xs: list[float], q: float) -> float:
     return s[min(len(s) - 1, int(q * (len(s) - 1)))]
 
 
-def _run(duration_s: float, busy: bool) -> str:
+def _run(duration_s: float, busy: bool, priority: int) -> str:
     tmp = Path(tempfile.mkdtemp(prefix="flowrig-lat-"))
     log = tmp / "rt.mcap"
+    config = tmp / "rig.toml"
+    config.write_text(f"[loop]\nrealtime_priority = {priority}\n", encoding="utf-8")
     hog = None
     if busy:
         hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
@@ -43,6 +47,8 @@ def _run(duration_s: float, busy: bool) -> str:
                 str(duration_s),
                 "--log",
                 str(log),
+                "--config",
+                str(config),
                 "--json",
             ],
             capture_output=True,
@@ -53,10 +59,19 @@ def _run(duration_s: float, busy: bool) -> str:
         if hog is not None:
             hog.kill()
             hog.wait()
+    sched = f"SCHED_FIFO {priority}" if priority else "ordinary    "
+    label = ("with a CPU hog" if busy else "idle          ") + "  " + sched
+    if not log.exists():
+        return f"latency {label}: did not run ({p.stderr.strip()[-300:]})"
     lat = [m.data["latency_us"] for m in iter_messages(log, ["control"]) if m.data["t_s"] >= 0.0]
-    seqs = [m.data["seq"] for m in iter_messages(log, ["imu"])]
-    missed = sum(b - a - 1 for a, b in itertools.pairwise(seqs) if b > a + 1)
-    label = "with a CPU hog" if busy else "idle          "
+    imu = [m.data for m in iter_messages(log, ["imu"])]
+    seqs = [d["seq"] for d in imu]
+    # decoded but not ticked on (seq gaps), and not decoded at all (the device clock jumps)
+    skipped = sum(b - a - 1 for a, b in itertools.pairwise(seqs) if b > a + 1)
+    period_ns = 1e9 / 800.0
+    dev = [d["device_time_ns"] for d in imu if d["device_time_ns"] >= 0]
+    lost = sum(max(0, round((b - a) / period_ns) - 1) for a, b in itertools.pairwise(dev))
+    missed = f"{lost} (of which {skipped} decoded, not ticked on)"
     if not lat:
         return f"latency {label}: no controlled ticks ({p.stderr.strip()[-200:]})"
     target = 1000.0 if busy else 300.0
@@ -65,10 +80,11 @@ def _run(duration_s: float, busy: bool) -> str:
     return (
         f"latency {label} {len(lat):7d} ticks  p50 {p50:7.0f} us  p99 {p99:7.0f} us"
         f"  max {max(lat):8.0f} us  (p99 target {target:.0f} us, ratio {p99 / target:.2f})"
-        f"  missed IMU {missed}  {end}"
+        f"  missed IMU samples {missed}  {end}"
     )
 
 
 def run() -> list[str]:
     d = float(os.environ.get("FLOWRIG_BENCH_LATENCY_S", "60"))
-    return [_run(d, busy=False), _run(d, busy=True)]
+    prios = [int(x) for x in os.environ.get("FLOWRIG_BENCH_LATENCY_PRIORITIES", "0,50").split(",")]
+    return [_run(d, busy=busy, priority=p) for p in prios for busy in (False, True)]

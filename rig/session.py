@@ -36,6 +36,7 @@ from rig.faults import FaultInjector
 from rig.iosink import SinkError
 from rig.live import LiveResult, LiveRunner
 from rig.preflight import preflight
+from rig.rt import apply_realtime_priority
 from rig.runtime import Loop, build_devices
 from rig.supervisor import Mode
 
@@ -69,6 +70,10 @@ def twin_main(config: str | None) -> int:
     from sim.wind import build_wind
 
     cfg = load_config(config)
+    # The twin keeps the devices' time: it runs at the loop's priority (its threads inherit it).
+    scheduling = apply_realtime_priority(cfg.loop.realtime_priority, "twin")
+    if cfg.loop.realtime_priority:
+        print(f"rig {scheduling}", file=sys.stderr, flush=True)
     if (
         cfg.devices.imu.driver != "vectornav"
         or cfg.devices.probes.driver != "dronecan"
@@ -260,6 +265,8 @@ class Session:
     def __init__(self, cfg: RigConfig, log_path: Path | None, *, dry_run: bool) -> None:
         self.cfg = cfg
         self.dry_run = dry_run
+        # Before the I/O process is spawned: it goes back to ordinary scheduling on fork.
+        self.scheduling = apply_realtime_priority(cfg.loop.realtime_priority, "the control loop")
         self.clock = MonotonicClock()
         self.log_path = log_path
         ctx = DeviceContext(clock=self.clock, probe_geometry=cfg.probe)
@@ -282,6 +289,7 @@ class Session:
         )
         self.supervisor = self.loop.supervisor
         self.loop.set_time_origin(self.clock.now_ns())
+        self.supervisor.note(0.0, "scheduling", self.scheduling)
         if not dry_run:
             cal = load_calibration(calibration_path(cfg.source, cfg.calibration))
             self.loop.gyro_bias = cal.gyro_bias_rad_s

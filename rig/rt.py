@@ -1,0 +1,69 @@
+"""Real-time scheduling of the processes that keep time (``loop.realtime_priority``).
+
+A control loop woken by its IMU frames only keeps its latency while the kernel runs it as soon
+as the frame is complete. Under the default time-sharing policy any other busy process on the
+machine (a compile, a plotting job, a second suite) gets its share of the cores first; under
+``SCHED_FIFO`` the loop preempts every ordinary process the moment it is runnable. The control
+process asks for it at start, and so does the twin of a real-time dry run (it stands for the
+devices, which have their own clocks). Children (the I/O process that records and publishes)
+go back to ordinary scheduling: ``SCHED_RESET_ON_FORK``.
+
+The loop sleeps between frames, so it cannot hog a core; the kernel also keeps 5 % of every
+second for ordinary processes (``/proc/sys/kernel/sched_rt_runtime_us``).
+"""
+
+from __future__ import annotations
+
+import os
+
+from drivers.errors import RigError
+
+
+class SchedulingError(RigError):
+    """The requested real-time priority cannot be had."""
+
+
+def apply_realtime_priority(priority: int, what: str) -> str:
+    """Run the calling thread (and the threads it starts) under SCHED_FIFO at ``priority``
+    (1-99); 0 leaves the scheduling alone. Returns a one-line description of what was set.
+    :class:`SchedulingError` when the system does not allow it."""
+    if priority == 0:
+        return f"{what}: ordinary scheduling (loop.realtime_priority = 0)"
+    if not hasattr(os, "sched_setscheduler") or not hasattr(os, "SCHED_FIFO"):
+        raise SchedulingError(
+            "loop.realtime_priority: this system has no SCHED_FIFO",
+            hint="set loop.realtime_priority = 0",
+        )
+    top = os.sched_get_priority_max(os.SCHED_FIFO)
+    if not 1 <= priority <= top:
+        raise SchedulingError(f"loop.realtime_priority: must be within 1..{top}, got {priority}")
+    policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
+    try:
+        os.sched_setscheduler(0, policy, os.sched_param(priority))
+    except PermissionError as err:
+        raise SchedulingError(
+            f"loop.realtime_priority: {what} may not use SCHED_FIFO priority {priority} "
+            f"({err.strerror})",
+            hint="run as root, grant CAP_SYS_NICE (setcap cap_sys_nice+ep on the interpreter) "
+            "or raise RLIMIT_RTPRIO (limits.conf rtprio), or set loop.realtime_priority = 0",
+        ) from err
+    except OSError as err:
+        raise SchedulingError(
+            f"loop.realtime_priority: SCHED_FIFO priority {priority} refused: {err.strerror}",
+            hint="set loop.realtime_priority = 0",
+        ) from err
+    return f"{what}: SCHED_FIFO priority {priority}"
+
+
+def current_policy() -> tuple[str, int]:
+    """The calling thread's policy name and priority, e.g. ``("SCHED_FIFO", 50)``."""
+    policy = os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
+    names = {
+        getattr(os, n): n
+        for n in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE")
+        if hasattr(os, n)
+    }
+    return names.get(policy, str(policy)), os.sched_getparam(0).sched_priority
+
+
+__all__ = ["SchedulingError", "apply_realtime_priority", "current_policy"]
