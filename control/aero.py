@@ -10,6 +10,7 @@ no dependency on the simulator.
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,13 +56,17 @@ class FlappingTable:
 class FlowFeedForward:
     """M_aero from an estimated body-frame wind through Eq. 2, interpolating the table."""
 
-    __slots__ = ("_beta", "_k_beta", "_phi", "_speed")
+    __slots__ = ("_beta", "_beta_t", "_k_beta", "_phi", "_phi_t", "_speed", "_speed_t")
 
     def __init__(self, table: FlappingTable, k_beta: float) -> None:
         self._speed: FloatArray = np.asarray(table.speed_m_s, dtype=float)
         self._beta: FloatArray = np.asarray(table.beta_max_rad, dtype=float)
         self._phi: FloatArray = np.asarray(table.phi_D_rad, dtype=float)
         self._k_beta = k_beta
+        # The same tables as plain floats for the per-tick lookup (see _interp).
+        self._speed_t: tuple[float, ...] = tuple(self._speed.tolist())
+        self._beta_t: tuple[float, ...] = tuple(self._beta.tolist())
+        self._phi_t: tuple[float, ...] = tuple(self._phi.tolist())
 
     def moment(self, wind_B: tuple[float, float, float]) -> tuple[float, float, float]:
         """Eq. 2 moment (N m) for the estimated relative wind (m/s, body frame).
@@ -69,6 +74,33 @@ class FlowFeedForward:
         Beyond the table the end values are held (the model breaks down there anyway).
         """
         s = math.hypot(wind_B[0], wind_B[1])
-        beta = float(np.interp(s, self._speed, self._beta))
-        phi = float(np.interp(s, self._speed, self._phi))
+        xp = self._speed_t
+        beta = _interp(s, xp, self._beta_t)
+        phi = _interp(s, xp, self._phi_t)
         return eq2_moment(self._k_beta, beta, phi, wind_B)
+
+
+def _interp(x: float, xp: tuple[float, ...], fp: tuple[float, ...]) -> float:
+    """``float(np.interp(x, xp, fp))`` for one x, on plain floats: the same steps as numpy's
+    C loop (end values held, exact hits returned as is, slope (fp[j+1] - fp[j]) / (xp[j+1] -
+    xp[j]) times (x - xp[j]) plus fp[j], its NaN fallbacks), so the same result bit for bit,
+    without numpy's per-call cost. ``xp`` increases strictly (FlappingTable checks it)."""
+    if x != x:
+        return x
+    if x < xp[0]:
+        return fp[0]
+    last = len(xp) - 1
+    if x >= xp[last]:
+        return fp[last]
+    j = bisect_right(xp, x) - 1
+    x0 = xp[j]
+    if x0 == x:
+        return fp[j]
+    f0, f1 = fp[j], fp[j + 1]
+    slope = (f1 - f0) / (xp[j + 1] - x0)
+    r = slope * (x - x0) + f0
+    if r != r:
+        r = slope * (x - xp[j + 1]) + f1
+        if r != r and f0 == f1:
+            r = f0
+    return r

@@ -186,6 +186,27 @@ def R_from_quat(q: Sequence[float]) -> FloatArray:
     )
 
 
+def R_flat_from_quat(q: Sequence[float]) -> tuple[float, ...]:
+    """:func:`R_from_quat` as its nine entries row by row, plain floats (the same values)."""
+    x, y, z, w = q
+    x, y, z, w = float(x), float(y), float(z), float(w)
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if n < _EPS:
+        raise ValueError("quaternion must be non-zero")
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return (
+        1 - 2 * (y * y + z * z),
+        2 * (x * y - z * w),
+        2 * (x * z + y * w),
+        2 * (x * y + z * w),
+        1 - 2 * (x * x + z * z),
+        2 * (y * z - x * w),
+        2 * (x * z - y * w),
+        2 * (y * z + x * w),
+        1 - 2 * (x * x + y * y),
+    )
+
+
 def euler_zyx_deg(R: FloatArray) -> tuple[float, float, float]:
     """(roll, pitch, yaw) in degrees, aerospace Z-Y-X order; for people, never for control."""
     pitch = math.asin(max(-1.0, min(1.0, -float(R[2, 0]))))

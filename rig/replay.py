@@ -14,11 +14,17 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import struct
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from control.estimator import WindEstimator, ZeroOffsets
+import msgspec
+
+from control.estimator import ProbeReading, WindEstimator, ZeroOffsets
+from control.geometric import control_step_flat
+from control.so3 import R_flat_from_quat
 from drivers.base import EscBank, ImuDriver, ManualClock, ProbeArray
 from drivers.errors import ConfigError
 from drivers.samples import EscTelemetry, ImuSample, ProbeSample
@@ -26,7 +32,8 @@ from rig.commands import decode_command
 from rig.config import RigConfig, from_dict, load_config
 from rig.dryrun import feedforward_for, log_metadata, open_sink, probe_models
 from rig.logio import LogError, iter_messages, read_metadata
-from rig.runtime import Loop
+from rig.messages import ControlMsg, EscMsg, ImuMsg, LoopStatsMsg, ProbeMsg, StateMsg, WindMsg
+from rig.runtime import Loop, _failed_output
 from rig.supervisor import Mode, Supervisor, Watch
 
 
@@ -134,13 +141,446 @@ def logged_config(path: Path) -> RigConfig:
     return from_dict(data, source=f"{path} (logged configuration)")
 
 
-_TOPICS = ["imu", "state", "probes", "esc", "events", "calibration"]
+_TOPICS = ["imu", "state", "control", "probes", "esc", "events", "calibration"]
+
+
+# --- reading the log --------------------------------------------------------------------------
+# The re-run reads about one message in four of a log (not /tf, wind, loop, raw_imu, raw_can),
+# and of those only a few fields: typed msgspec structs skip the rest while decoding, and the
+# chunks' message indexes (MCAP MessageIndex records) locate the wanted messages without
+# walking every record of every chunk. Field types are Any: the values are what a plain JSON
+# decode gives (lists, None for a logged NaN), exactly as rig.logio.iter_messages yields them.
+
+
+class _ImuRec(msgspec.Struct):
+    t_s: Any
+    seq: Any
+    device_time_ns: Any
+    quaternion_xyzw: Any
+    omega_B_rad_s: Any
+    accel_B_m_s2: Any
+
+
+class _StateRec(msgspec.Struct):
+    mode: Any
+    quaternion_d_xyzw: Any
+
+
+class _ControlRec(msgspec.Struct):
+    thrust_cmd_N: Any
+
+
+class _ProbeRec(msgspec.Struct):
+    seq: Any
+    probe: Any
+    differential_pressure_Pa: Any
+    temperature_K: Any
+
+
+class _EscRec(msgspec.Struct):
+    index: Any
+    rpm: Any
+    voltage_V: Any
+    current_A: Any
+    temperature_K: Any
+    error_count: Any
+
+
+_DECODERS: dict[str, Callable[[Any], Any]] = {
+    "imu": msgspec.json.Decoder(_ImuRec).decode,
+    "state": msgspec.json.Decoder(_StateRec).decode,
+    "control": msgspec.json.Decoder(_ControlRec).decode,
+    "probes": msgspec.json.Decoder(_ProbeRec).decode,
+    "esc": msgspec.json.Decoder(_EscRec).decode,
+    "events": msgspec.json.decode,
+    "calibration": msgspec.json.decode,
+}
+
+_MAGIC = b"\x89MCAP0\r\n"
+_OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_INDEX = 0x04, 0x05, 0x06, 0x07
+_OP_DATA_END, _OP_FOOTER = 0x0F, 0x02
+_REC = struct.Struct("<BQ")
+_MSG = struct.Struct("<HIQQ")
+_CHUNK = struct.Struct("<QQQI")
+_U16 = struct.Struct("<H")
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+_ENTRY = struct.Struct("<QQ")
+_MSG_DATA = 9 + _MSG.size  # a message record's payload starts here
+
+
+class _Unsupported(Exception):
+    """Something this reader does not handle: use rig.logio.iter_messages."""
+
+
+def _records(buf: bytes | memoryview, start: int, end: int) -> Iterator[tuple[int, int, int]]:
+    """(opcode, content start, content end) of each complete record in buf[start:end]."""
+    off = start
+    unpack = _REC.unpack_from
+    while off + 9 <= end:
+        op, n = unpack(buf, off)
+        body = off + 9
+        if body + n > end:
+            return  # truncated: the writer died inside this record
+        yield op, body, body + n
+        off = body + n
+
+
+def _string(buf: bytes | memoryview, off: int) -> tuple[str, int]:
+    (n,) = _U32.unpack_from(buf, off)
+    off += 4
+    return bytes(buf[off : off + n]).decode(), off + n
+
+
+def _decompress(kind: str, data: bytes, size: int) -> bytes:
+    if kind == "":
+        return data
+    if kind == "zstd":
+        import zstandard
+
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+    if kind == "lz4":
+        import lz4.frame
+
+        out: bytes = lz4.frame.decompress(data)
+        return out
+    raise _Unsupported(kind)
+
+
+def _read_log(path: Path) -> Iterator[tuple[str, int, Any]]:
+    """(topic, log time, decoded payload) of every message of :data:`_TOPICS` in file order,
+    the same sequence as ``rig.logio.iter_messages(path, _TOPICS)`` (a test compares them)."""
+    try:
+        plan = _plan(path)
+    except _Unsupported:
+        plan = None
+    if plan is None:
+        for m in iter_messages(path, _TOPICS):
+            d = m.data
+            dec = _DECODERS[m.topic]
+            if dec is not msgspec.json.decode:
+                d = dec(msgspec.json.encode(d))
+            yield m.topic, m.log_time_ns, d
+        return
+    buf, channels, chunks = plan
+    want = {cid: (t, _DECODERS[t]) for cid, t in channels.items() if t in _DECODERS}
+    unpack_msg = _MSG.unpack_from
+    for a, b, indexes, trusted in chunks:
+        _start, _end, usize, _crc = _CHUNK.unpack_from(buf, a)
+        kind, off = _string(buf, a + _CHUNK.size)
+        (rlen,) = _U64.unpack_from(buf, off)
+        off += 8
+        if off + rlen > b:
+            return
+        inner = memoryview(_decompress(kind, buf[off : off + rlen], usize))
+        if trusted:
+            # Offsets of the wanted messages from the chunk's message indexes, in file order.
+            entries: list[tuple[int, int]] = []
+            for cid, ia, ib in indexes:
+                if cid in want:
+                    entries.extend((o, cid) for _t, o in _ENTRY.iter_unpack(buf[ia:ib]))
+            entries.sort()
+            for o, cid in entries:
+                (n,) = _U64.unpack_from(inner, o + 1)
+                _cid, _seq, log_time, _pub = unpack_msg(inner, o + 9)
+                topic, dec = want[cid]
+                yield topic, log_time, dec(inner[o + _MSG_DATA : o + 9 + n])
+            continue
+        for op, ra, rb in _records(inner, 0, len(inner)):
+            if op == _OP_CHANNEL:
+                (cid,) = _U16.unpack_from(inner, ra)
+                name, _ = _string(inner, ra + 4)
+                if name in _DECODERS:
+                    want[cid] = (name, _DECODERS[name])
+            elif op == _OP_MESSAGE:
+                cid, _seq, log_time, _pub = unpack_msg(inner, ra)
+                w = want.get(cid)
+                if w is not None:
+                    yield w[0], log_time, w[1](inner[ra + _MSG.size : rb])
+
+
+def _plan(
+    path: Path,
+) -> tuple[bytes, dict[int, str], list[tuple[int, int, list[tuple[int, int, int]], bool]]] | None:
+    """The data section's chunks, each with its message indexes ((channel, start, end) of
+    the entries) and whether they can be trusted: the chunk has some and a record other than
+    a message index follows them (the writer finished that chunk's indexes). None when the log
+    has what this reader leaves to iter_messages (no magic, messages outside chunks, an index
+    naming a channel not declared at the top level)."""
+    if not path.is_file():
+        raise LogError(f"{path}: no such log file")
+    buf = path.read_bytes()
+    if not buf.startswith(_MAGIC):
+        return None
+    channels: dict[int, str] = {}
+    chunks: list[tuple[int, int, list[tuple[int, int, int]], bool]] = []
+    current: tuple[int, int, list[tuple[int, int, int]]] | None = None
+
+    def close(trusted: bool) -> None:
+        nonlocal current
+        if current is not None:
+            a, b, idx = current
+            chunks.append((a, b, idx, trusted and bool(idx)))
+            current = None
+
+    for op, a, b in _records(buf, len(_MAGIC), len(buf)):
+        if op == _OP_INDEX and current is not None:
+            (cid,) = _U16.unpack_from(buf, a)
+            (n,) = _U32.unpack_from(buf, a + 2)
+            if a + 6 + n > b:
+                return None
+            current[2].append((cid, a + 6, a + 6 + n))
+            continue
+        close(True)
+        if op == _OP_CHUNK:
+            current = (a, b, [])
+        elif op == _OP_CHANNEL:
+            (cid,) = _U16.unpack_from(buf, a)
+            channels[cid] = _string(buf, a + 4)[0]
+        elif op == _OP_MESSAGE:
+            return None
+        elif op in (_OP_DATA_END, _OP_FOOTER):
+            break  # the summary section repeats channels; the data section is complete
+    close(False)  # the file ends after this chunk's indexes: they may be incomplete
+    for _a, _b, idx, trusted in chunks:
+        if trusted and any(cid not in channels for cid, _ia, _ib in idx):
+            return None
+    return buf, channels, chunks
+
+
+# --- the re-run's tick --------------------------------------------------------------------------
+
+
+class _FastTick:
+    """:meth:`rig.runtime.Loop.process` for a re-run, without the devices and asyncio.
+
+    The same computation in the same order on the same Loop's state (wind estimator,
+    feed-forward, ``control_step_flat`` — what ``control_step`` runs — setpoint, gains,
+    integrator, supervisor mode and gate, probe-loss events, loop statistics, messages), minus
+    what a re-run does not use: the watchdog inputs (the supervisor follows the log) and the
+    run summary. ``rerun(..., fast=False)`` drives the Loop itself, the reference that
+    tests/test_replay.py compares this with, command for command and message for message.
+    """
+
+    def __init__(self, loop: Loop, n_probes: int) -> None:
+        self.loop = loop
+        self.n_probes = n_probes
+        self.probe_latest: list[ProbeSample | None] = [None] * n_probes
+        self.esc_latest: list[EscTelemetry | None] = [None, None, None, None]
+        self.commands: list[tuple[float, float, float, float]] = []
+        self.limit_ns = loop.supervisor.limits.probe_timeout_s * 1e9
+        self.oldest_probe_ns = 0  # min(loop._probe_last_ns.values()), kept as they change
+
+    def tick(self, imu: ImuSample, probes: list[ProbeSample], escs: list[EscTelemetry]) -> None:
+        loop = self.loop
+        now = loop.clock.now_ns()
+        t_start = now
+        t_s = loop.t_s(imu.t_ns)
+        R = R_flat_from_quat(imu.quaternion_xyzw)
+        gb = loop.gyro_bias
+        w_meas = imu.omega_B_rad_s
+        if gb != (0.0, 0.0, 0.0):
+            w_meas = (w_meas[0] - gb[0], w_meas[1] - gb[1], w_meas[2] - gb[2])
+
+        # Probes and ESC telemetry that arrived since the last tick (ProbeArray.latest and
+        # EscBank.telemetry, then the Loop's filter on what it has seen).
+        new_probes: list[ProbeSample] = []
+        if probes:
+            latest = self.probe_latest
+            for s in probes:
+                if 0 <= s.probe < self.n_probes:
+                    latest[s.probe] = s
+            seen = loop._probe_seen
+            new_probes = [s for s in latest if s is not None and seen.get(s.probe) != s.seq]
+            last_ns = loop._probe_last_ns
+            for s in new_probes:
+                seen[s.probe] = s.seq
+                last_ns[s.probe] = s.t_ns
+                loop._last_probe_ns = (
+                    s.t_ns if loop._last_probe_ns is None else max(loop._last_probe_ns, s.t_ns)
+                )
+            self.oldest_probe_ns = min(last_ns.values())
+        if loop._probe_last_ns and (
+            loop._probes_lost or now - self.oldest_probe_ns > self.limit_ns
+        ):
+            loop._watch_probes(t_s)  # otherwise it has nothing to say
+        new_esc: list[EscTelemetry] = []
+        if escs:
+            tel = self.esc_latest
+            for x in escs:
+                if 0 <= x.index < 4:
+                    tel[x.index] = x
+            esc_seen = loop._esc_seen
+            for i, e in enumerate(tel):
+                if e is not None and e.t_ns != esc_seen[i]:
+                    esc_seen[i] = e.t_ns
+                    new_esc.append(e)
+
+        sup = loop.supervisor
+        params = loop.params
+        est = None
+        try:
+            if loop.wind is not None:
+                t0 = loop._t0_ns
+                assert t0 is not None  # loop.t_s set it
+                readings = [
+                    ProbeReading(p.probe, (p.t_ns - t0) * 1e-9, p.differential_pressure_Pa)
+                    for p in new_probes
+                ]
+                est = loop.wind.update(t_s, readings, w_meas)
+                loop.last_wind = est
+            use_ff = (
+                params.flow_sensing
+                and loop.feedforward is not None
+                and est is not None
+                and est.status == "ok"
+                and not sup.degraded
+            )
+            M_ff = (
+                loop.feedforward.moment(est.wind_B_m_s)  # type: ignore[union-attr]
+                if use_ff
+                else (0.0, 0.0, 0.0)
+            )
+            out, new_state = control_step_flat(
+                R,
+                (float(w_meas[0]), float(w_meas[1]), float(w_meas[2])),
+                loop.setpoint,
+                M_ff,
+                loop.model,
+                params,
+                loop.cstate,
+                loop.dt,
+            )
+        except Exception as err:  # as the Loop: any controller error stops the motors
+            sup.failsafe(t_s, f"controller error: {type(err).__name__}: {err}")
+            out, new_state = _failed_output(loop.last_output), loop.cstate
+            use_ff = False
+        if sup.mode is Mode.ACTIVE:
+            loop.cstate = new_state
+        cmd = sup.gate(out.thrust_N)
+        for t in cmd:  # EscBank.command
+            if not (t == t) or t in (math.inf, -math.inf):
+                raise ValueError(f"escs: non-finite thrust command {cmd}")
+        self.commands.append(cmd)
+        t_cmd = loop.clock.now_ns()
+        loop.last_output = out
+
+        loop._seq += 1
+        seq = loop._seq
+        sink = loop.sink
+        if sink is None:
+            loop._pending_events.clear()
+            return
+        loop.stats.record(imu, t_start, t_cmd)
+        t_ns = imu.t_ns
+        state = StateMsg(
+            t_s=t_s,
+            seq=seq,
+            quaternion_xyzw=imu.quaternion_xyzw,
+            omega_B_rad_s=w_meas,
+            quaternion_d_xyzw=loop._q_d,
+            e_R=out.e_R,
+            e_Omega_rad_s=out.e_Omega_rad_s,
+            psi=out.psi,
+            error_angle_deg=math.degrees(out.error_angle_rad),
+            mode=sup.mode.value,
+        )
+        control = ControlMsg(
+            t_s=t_s,
+            seq=seq,
+            thrust_N=out.thrust_N,
+            thrust_demand_N=out.thrust_demand_N,
+            saturated=out.saturated,
+            v=out.v,
+            v_applied=out.v_applied,
+            delta=out.delta,
+            u=out.u,
+            lemma1_slack_N=out.lemma1_slack_N,
+            prop2_slack_N=out.prop2_slack_N,
+            M_aero_ff_Nm=out.M_aero_ff_Nm,
+            saturation_mode=params.saturation,
+            flow_sensing=use_ff,
+            thrust_cmd_N=cmd,
+            latency_us=(t_cmd - imu.t_ns) * 1e-3,
+        )
+        put = sink.put
+        put(
+            ImuMsg.TOPIC,
+            ImuMsg(
+                t_s,
+                imu.seq,
+                imu.device_time_ns,
+                imu.quaternion_xyzw,
+                imu.omega_B_rad_s,
+                imu.accel_B_m_s2,
+            ),
+            t_ns,
+        )
+        put(StateMsg.TOPIC, state, t_ns)
+        put(ControlMsg.TOPIC, control, t_ns)
+        names = loop._probe_names
+        for p in new_probes:
+            name = names[p.probe] if p.probe < len(names) else str(p.probe)
+            put(
+                ProbeMsg.TOPIC,
+                ProbeMsg(
+                    loop.t_s(p.t_ns),
+                    p.seq,
+                    p.probe,
+                    name,
+                    p.differential_pressure_Pa,
+                    p.temperature_K,
+                ),
+                p.t_ns,
+            )
+        for e in new_esc:
+            put(
+                EscMsg.TOPIC,
+                EscMsg(
+                    loop.t_s(e.t_ns),
+                    e.index,
+                    e.rpm,
+                    e.voltage_V,
+                    e.current_A,
+                    e.temperature_K,
+                    e.error_count,
+                ),
+                e.t_ns,
+            )
+        if est is not None:
+            truth = loop.truth_wind_B() if loop.truth_wind_B is not None else _NAN3
+            put(
+                WindMsg.TOPIC,
+                WindMsg(
+                    t_s,
+                    seq,
+                    est.wind_B_m_s,
+                    est.std_B_m_s,
+                    est.status,
+                    est.n_used,
+                    est.n_rejected,
+                    truth,
+                ),
+                t_ns,
+            )
+        loop.flush_events(t_ns)
+        if seq % loop.STATS_EVERY == 0:
+            put(LoopStatsMsg.TOPIC, loop.stats.message(t_s, sink.dropped), t_ns)
+        if seq % loop.flush_every == 0:
+            sink.flush()
+
+
+_NAN3 = (math.nan, math.nan, math.nan)
+_MODES = {m.value: m for m in Mode}
+# Ticks per hand-over to the I/O process when the re-run writes a log (the log is the same).
+_FLUSH_EVERY = 64
 
 
 async def rerun(
-    log: str | Path, out: Path | None, *, config: str | Path | None = None
+    log: str | Path, out: Path | None, *, config: str | Path | None = None, fast: bool = True
 ) -> RerunResult:
-    """Re-run ``log``; see the module docstring."""
+    """Re-run ``log``; see the module docstring. ``fast=False`` drives the full Loop (its
+    devices, asyncio and Loop.process) instead of :class:`_FastTick`: the same result."""
     import time
 
     path = Path(log)
@@ -167,114 +607,126 @@ async def rerun(
         feedforward=feedforward_for(cfg.plant),
         allow_unsaturated=True,
     )
+    loop.flush_every = _FLUSH_EVERY
+    fast_tick = _FastTick(loop, len(cfg.probe)) if fast else None
     sup = loop.supervisor
     wall0 = time.perf_counter()
     origin_set = False
+    logged_cmd: list[tuple[float, ...]] = []
     # One tick's group in the log: imu, state, control, probes, esc, wind, events; then,
     # between ticks, calibration. A group is complete when the next imu message arrives.
-    group: dict[str, Any] | None = None
+    sample: ImuSample | None = None
+    mode: str | None = None
+    q_d: tuple[float, ...] = ()
+    g_probes: list[ProbeSample] = []
+    g_esc: list[EscTelemetry] = []
+    g_events: list[dict[str, Any]] = []
+    g_cal: list[tuple[int, dict[str, Any]]] = []
 
-    async def run_group(g: dict[str, Any] | None) -> None:
-        if g is None or g.get("mode") is None:
+    async def run_group() -> None:
+        if sample is None or mode is None:
             return
         # Commands were applied between ticks, before this one (their events are flushed with
         # this tick); degradation was decided during this tick, for the next one.
-        for ev in g["events"]:
+        for ev in g_events:
             if ev["kind"] == "command":
                 _apply_command(loop, ev)
-        sup.mode = Mode(g["mode"])
-        loop.set_setpoint_quaternion(g["q_d"])
-        probes.pending = g["probes"]
-        escs.pending = g["esc"]
-        clock.t_ns = g["sample"].t_ns
-        imu.next = g["sample"]
-        await loop.tick()
-        for ev in g["events"]:
+        sup.mode = _MODES[mode] if mode in _MODES else Mode(mode)
+        loop.set_setpoint_quaternion(q_d)
+        clock.t_ns = sample.t_ns
+        if fast_tick is not None:
+            fast_tick.tick(sample, g_probes, g_esc)
+        else:
+            probes.pending = g_probes
+            escs.pending = g_esc
+            imu.next = sample
+            await loop.tick()
+        for ev in g_events:
             if ev["kind"] == "degraded":
                 sup.degraded = True
             elif ev["kind"] == "recovered":
                 sup.degraded = False
-        for cal in g["calibration"]:
+        for cal in g_cal:
             _apply_calibration(loop, clock, cal)
 
     try:
         async with imu, probes, escs:
-            for m in iter_messages(path, _TOPICS):
-                d = m.data
-                if m.topic == "imu":
-                    await run_group(group)
+            for topic, t_ns, d in _read_log(path):
+                if topic == "imu":
+                    await run_group()
                     if not origin_set:
-                        loop.set_time_origin(m.log_time_ns - round(d["t_s"] * 1e9))
+                        loop.set_time_origin(t_ns - round(d.t_s * 1e9))
                         origin_set = True
                     sample = ImuSample(
-                        t_ns=m.log_time_ns,
-                        seq=d["seq"],
-                        device_time_ns=d["device_time_ns"],
-                        quaternion_xyzw=tuple(d["quaternion_xyzw"]),
-                        omega_B_rad_s=tuple(d["omega_B_rad_s"]),
-                        accel_B_m_s2=tuple(d["accel_B_m_s2"]),
+                        t_ns=t_ns,
+                        seq=d.seq,
+                        device_time_ns=d.device_time_ns,
+                        quaternion_xyzw=tuple(d.quaternion_xyzw),
+                        omega_B_rad_s=tuple(d.omega_B_rad_s),
+                        accel_B_m_s2=tuple(d.accel_B_m_s2),
                     )
-                    group = {
-                        "sample": sample,
-                        "mode": None,
-                        "q_d": None,
-                        "probes": [],
-                        "esc": [],
-                        "events": [],
-                        "calibration": [],
-                    }
-                elif group is None:
-                    if m.topic == "calibration":
-                        _apply_calibration(loop, clock, (m.log_time_ns, d))
-                elif m.topic == "state":
-                    group["mode"] = d["mode"]
-                    group["q_d"] = tuple(d["quaternion_d_xyzw"])
-                elif m.topic == "probes":
-                    group["probes"].append(
+                    mode = None
+                    q_d = ()
+                    g_probes, g_esc, g_events, g_cal = [], [], [], []
+                elif topic == "control":
+                    logged_cmd.append(tuple(d.thrust_cmd_N))
+                elif sample is None:
+                    if topic == "calibration":
+                        _apply_calibration(loop, clock, (t_ns, d))
+                elif topic == "state":
+                    mode = d.mode
+                    q_d = tuple(d.quaternion_d_xyzw)
+                elif topic == "probes":
+                    g_probes.append(
                         ProbeSample(
-                            m.log_time_ns,
-                            d["seq"],
-                            d["probe"],
-                            _f(d["differential_pressure_Pa"]),
-                            _f(d["temperature_K"]),
+                            t_ns,
+                            d.seq,
+                            d.probe,
+                            _f(d.differential_pressure_Pa),
+                            _f(d.temperature_K),
                         )
                     )
-                elif m.topic == "esc":
-                    group["esc"].append(
+                elif topic == "esc":
+                    g_esc.append(
                         EscTelemetry(
-                            m.log_time_ns,
-                            d["index"],
-                            _f(d["rpm"]),
-                            _f(d["voltage_V"]),
-                            _f(d["current_A"]),
-                            _f(d["temperature_K"]),
-                            d["error_count"],
+                            t_ns,
+                            d.index,
+                            _f(d.rpm),
+                            _f(d.voltage_V),
+                            _f(d.current_A),
+                            _f(d.temperature_K),
+                            d.error_count,
                         )
                     )
-                elif m.topic == "events":
-                    group["events"].append(d)
-                elif m.topic == "calibration":
-                    group["calibration"].append((m.log_time_ns, d))
-            await run_group(group)
+                elif topic == "events":
+                    g_events.append(d)
+                elif topic == "calibration":
+                    g_cal.append((t_ns, d))
+            await run_group()
     finally:
         if sink is not None:
             sink.close()
-    logged_cmd: list[tuple[float, ...]] = []
-    for m in iter_messages(path, ["control"]):
-        logged_cmd.append(tuple(m.data["thrust_cmd_N"]))
-    new = escs.commands
+    new = fast_tick.commands if fast_tick is not None else escs.commands
     n = min(len(new), len(logged_cmd))
     if n == 0:
         raise LogError(f"{path}: no ticks to re-run")
-    diffs = [max(abs(a - b) for a, b in zip(new[i], logged_cmd[i], strict=True)) for i in range(n)]
+    same = new[:n] == logged_cmd[:n]
+    if same:
+        # Equal finite commands (the ESC check refused others): every difference is 0.0.
+        max_diff = rms_diff = 0.0
+    else:
+        diffs = [
+            max(abs(a - b) for a, b in zip(new[i], logged_cmd[i], strict=True)) for i in range(n)
+        ]
+        max_diff = max(diffs)
+        rms_diff = math.sqrt(sum(x * x for x in diffs) / n)
     wall = time.perf_counter() - wall0
     sim_s = n * loop.dt
     return RerunResult(
         ticks=n,
-        max_abs_thrust_diff_N=max(diffs),
-        rms_thrust_diff_N=math.sqrt(sum(x * x for x in diffs) / n),
-        identical=all(tuple(new[i]) == tuple(logged_cmd[i]) for i in range(n))
-        and len(new) == len(logged_cmd),
+        max_abs_thrust_diff_N=max_diff,
+        rms_thrust_diff_N=rms_diff,
+        identical=same and len(new) == len(logged_cmd),
         log=str(out) if out is not None else None,
         config_source=cfg.source,
         wall_s=wall,
