@@ -430,7 +430,22 @@ def _ms(x: float | None) -> str:
     return "-" if x is None else f"{x:.2f}"
 
 
-def render_table(results: Sequence[CaseResult], *, command: str, wall_s: float) -> str:
+def _scheduling_note(results: Sequence[CaseResult], base: RigConfig | None) -> str:
+    if all(r.case in {c.name for c in LOOP_CASES} for r in results):
+        return "Every case ran in lockstep (simulated time): scheduling does not matter."
+    from rig.campaign_proc import campaign_priority
+
+    p = campaign_priority(base or RigConfig())
+    how = f"SCHED_FIFO priority {p}" if p else "ordinary scheduling (SCHED_FIFO not permitted)"
+    return (
+        f"The real-time rigs of the process cases (and their twins) ran with {how}"
+        f" (`loop.realtime_priority = {p}`), as on the stand's computer (docs/operating.md)."
+    )
+
+
+def render_table(
+    results: Sequence[CaseResult], *, command: str, wall_s: float, base: RigConfig | None = None
+) -> str:
     from rig.dryrun import _git_revision
 
     n_ok = sum(r.passed for r in results)
@@ -446,6 +461,8 @@ def render_table(results: Sequence[CaseResult], *, command: str, wall_s: float) 
         " the disk, Zenoh peers). detect = fault to the supervisor's event; safe = event to the"
         " first all-zero `esc.RawCommand` on the CAN bus (or to the process stopping, for"
         " signals). Times in ms.",
+        "",
+        _scheduling_note(results, base),
         "",
         "| case | injection | expected | observed | pass | detect | safe | event in the log"
         " | log reads | detail |",
@@ -523,7 +540,7 @@ def cmd_campaign(args: Any) -> int:
     )
     wall = time.perf_counter() - t0
     command = "rig campaign" + (f" --only {args.only!r}" if args.only else "")
-    table = render_table(results, command=command, wall_s=wall)
+    table = render_table(results, command=command, wall_s=wall, base=cfg)
     if args.out == "-":
         print(table)
     else:

@@ -141,8 +141,24 @@ def to_toml(data: dict[str, Any]) -> str:
     return "\n".join(lines).lstrip("\n") + "\n"
 
 
+CAMPAIGN_RT_PRIORITY = 50
+"""``loop.realtime_priority`` of the campaign's real-time rigs where the system permits it (as
+on the stand's computer, docs/operating.md); else what the base configuration says."""
+
+
+def campaign_priority(base: RigConfig) -> int:
+    """The SCHED_FIFO priority the campaign's rigs run at: the base configuration's, else
+    :data:`CAMPAIGN_RT_PRIORITY` when this user may use it (root or an rtprio limit)."""
+    if base.loop.realtime_priority:
+        return base.loop.realtime_priority
+    soft = resource.getrlimit(resource.RLIMIT_RTPRIO)[0]
+    allowed = os.geteuid() == 0 or soft == resource.RLIM_INFINITY or soft >= CAMPAIGN_RT_PRIORITY
+    return CAMPAIGN_RT_PRIORITY if allowed and hasattr(os, "SCHED_FIFO") else 0
+
+
 def campaign_config(base: RigConfig, port: int, **sim: Any) -> RigConfig:
-    """``base`` on a plain loopback bus at ``port``, raw channels on, wire drivers."""
+    """``base`` on a plain loopback bus at ``port``, raw channels on, wire drivers, at the
+    campaign's real-time priority (:func:`campaign_priority`)."""
     bus = BusConfig(
         listen=(f"tcp/127.0.0.1:{port}",),
         telemetry_rate_hz=base.bus.telemetry_rate_hz,
@@ -160,6 +176,7 @@ def campaign_config(base: RigConfig, port: int, **sim: Any) -> RigConfig:
         bus=bus,
         supervisor=sup,
         log=replace(base.log, enabled=True, raw_frames=True),
+        loop=replace(base.loop, realtime_priority=campaign_priority(base)),
         devices=d if wire else DevicesConfig(),
         sim=replace(base.sim, **sim) if sim else base.sim,
     )

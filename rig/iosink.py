@@ -702,6 +702,9 @@ def _io_main(
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     _limit_file_size()
+    from rig.rt import ordinary_scheduling
+
+    ordinary_scheduling()  # the control process may be SCHED_FIFO; recording is not urgent
     from rig.messages import StateMsg, encode
     from rig.recorder import Recorder, frame_transform_json
 

@@ -5,8 +5,10 @@ as the frame is complete. Under the default time-sharing policy any other busy p
 machine (a compile, a plotting job, a second suite) gets its share of the cores first; under
 ``SCHED_FIFO`` the loop preempts every ordinary process the moment it is runnable. The control
 process asks for it at start, and so does the twin of a real-time dry run (it stands for the
-devices, which have their own clocks). Children (the I/O process that records and publishes)
-go back to ordinary scheduling: ``SCHED_RESET_ON_FORK``.
+devices, which have their own clocks); the threads they start (CAN readers, the twin's clock)
+inherit it. The I/O process that records and publishes goes back to ordinary scheduling when
+it starts (:func:`ordinary_scheduling`). (``SCHED_RESET_ON_FORK`` would also reset every new
+thread, which is why it is not used.)
 
 The loop sleeps between frames, so it cannot hog a core; the kernel also keeps 5 % of every
 second for ordinary processes (``/proc/sys/kernel/sched_rt_runtime_us``).
@@ -37,9 +39,8 @@ def apply_realtime_priority(priority: int, what: str) -> str:
     top = os.sched_get_priority_max(os.SCHED_FIFO)
     if not 1 <= priority <= top:
         raise SchedulingError(f"loop.realtime_priority: must be within 1..{top}, got {priority}")
-    policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
     try:
-        os.sched_setscheduler(0, policy, os.sched_param(priority))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except PermissionError as err:
         raise SchedulingError(
             f"loop.realtime_priority: {what} may not use SCHED_FIFO priority {priority} "
@@ -55,6 +56,12 @@ def apply_realtime_priority(priority: int, what: str) -> str:
     return f"{what}: SCHED_FIFO priority {priority}"
 
 
+def ordinary_scheduling() -> None:
+    """Back to SCHED_OTHER if this process inherited a real-time policy (always permitted)."""
+    if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) != os.SCHED_OTHER:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 def current_policy() -> tuple[str, int]:
     """The calling thread's policy name and priority, e.g. ``("SCHED_FIFO", 50)``."""
     policy = os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
@@ -66,4 +73,4 @@ def current_policy() -> tuple[str, int]:
     return names.get(policy, str(policy)), os.sched_getparam(0).sched_priority
 
 
-__all__ = ["SchedulingError", "apply_realtime_priority", "current_policy"]
+__all__ = ["SchedulingError", "apply_realtime_priority", "current_policy", "ordinary_scheduling"]

@@ -265,7 +265,7 @@ class Session:
     def __init__(self, cfg: RigConfig, log_path: Path | None, *, dry_run: bool) -> None:
         self.cfg = cfg
         self.dry_run = dry_run
-        # Before the I/O process is spawned: it goes back to ordinary scheduling on fork.
+        # Threads started from here on inherit it; the I/O process resets itself to ordinary.
         self.scheduling = apply_realtime_priority(cfg.loop.realtime_priority, "the control loop")
         self.clock = MonotonicClock()
         self.log_path = log_path

@@ -22,14 +22,20 @@ except SchedulingError as err:
     print(json.dumps({"refused": str(err), "hint": err.hint}))
     sys.exit(0)
 me = current_policy()
+import threading
+seen = []
+t = threading.Thread(target=lambda: seen.append(current_policy()))
+t.start(); t.join()
 r, w = os.pipe()
 pid = os.fork()
 if pid == 0:
+    from rig.rt import ordinary_scheduling
+    ordinary_scheduling()  # what the I/O process does first
     os.write(w, json.dumps(current_policy()).encode())
     os._exit(0)
 os.waitpid(pid, 0)
 child = json.loads(os.read(r, 1000))
-print(json.dumps({"said": said, "me": me, "child": child}))
+print(json.dumps({"said": said, "me": me, "thread": seen[0], "child": child}))
 """
 
 
@@ -39,7 +45,7 @@ def test_zero_leaves_scheduling_alone() -> None:
     assert current_policy() == before
 
 
-def test_fifo_for_the_process_and_ordinary_for_its_children() -> None:
+def test_fifo_for_the_process_and_its_threads_ordinary_for_the_io_process() -> None:
     out = subprocess.run(
         [sys.executable, "-c", CHILD, "10"], capture_output=True, text=True, check=True
     ).stdout
@@ -48,6 +54,7 @@ def test_fifo_for_the_process_and_ordinary_for_its_children() -> None:
         assert r["refused"].startswith("loop.realtime_priority:") and "0" in r["hint"]
         pytest.skip(f"SCHED_FIFO not permitted here: {r['refused']}")
     assert r["me"] == ["SCHED_FIFO", 10] and "SCHED_FIFO priority 10" in r["said"]
+    assert r["thread"] == ["SCHED_FIFO", 10]  # CAN readers, the twin's clock thread
     assert r["child"] == ["SCHED_OTHER", 0]  # the I/O process is not real-time
 
 
