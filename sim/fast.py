@@ -26,6 +26,11 @@ Wind: a :class:`sim.wind.WindField` of steady wind and 1-cosine gust trains is e
 kernel with the formulas of ``WindField.velocity_W``; any other wind (turbulence, CSV series, or
 any object with ``velocity_W(t)``) is evaluated in Python each step and handed to the kernel.
 
+:class:`CompiledStand` is the other use of the same kernels: :class:`sim.stand.Stand` with the
+motor lag, rotors and plant step of ``Stand.advance`` in one kernel call (``_stand_step``) and
+everything else (wind, commands, holding, sensors) the base class's; dry runs and the twin
+process use it with ``sim.plant_core = "compiled"`` (rig/dryrun.py ``build_stand``).
+
 numba is an optional dependency (``pip install 'flowrig[fast]'``): without it, importing this
 module raises :class:`FastCoreUnavailable`, an ImportError.
 """
@@ -42,10 +47,12 @@ import numpy.typing as npt
 
 from control.allocation import SATURATION_MODES
 from control.geometric import ControllerParams, ControlModel, Setpoint
+from control.probes import ProbeModel
 from sim import rotor
 from sim.params import ROTOR_DIRECTIONS_B, StandParams
 from sim.rotor import LAMBDA_AXIAL_MAX, MU_MAX, OMEGA_EPS_RAD_S
-from sim.stand import InitialCondition
+from sim.sensors import SensorsConfig
+from sim.stand import InitialCondition, Stand
 from sim.wind import WindField
 
 FloatArray = npt.NDArray[np.float64]
@@ -562,6 +569,54 @@ def _prime(x: FloatArray, k: FloatArray, gusts: FloatArray, samples: FloatArray)
     _rotors(x, k, wx, wy, wz, False)
 
 
+# CompiledStand's state vector: the layout above, then what the rotors saw in the last
+# evaluation (the inputs of CompiledStand.last_aero).
+X_SEEN_W = N_STATE  # rotor speeds (4)
+X_SEEN_V = N_STATE + 4  # air relative to each hub, body frame (4 x 3)
+N_STAND_STATE = N_STATE + 16
+
+
+@njit("UniTuple(f8, 3)(f8[::1], f8[::1], f8, f8, f8, f8, f8, b1, b1, b1)", cache=True)
+def _stand_step(
+    x: FloatArray,
+    k: FloatArray,
+    wx: float,
+    wy: float,
+    wz: float,
+    a: float,
+    dt: float,
+    lag: bool,
+    ideal: bool,
+    move: bool,
+) -> tuple[float, float, float]:
+    """Stand.advance with rotor model "bemt" (Stand._update_thrust, then AttitudePlant.step):
+    the motor lag with factor ``a`` if ``lag``, the rotors in the world-frame wind (wx, wy, wz)
+    (thrusts as in x[X_THRUST] if ``ideal``), then the RKMK4 step of ``dt`` if ``move``. Returns
+    the total moment."""
+    if lag:
+        for i in range(4):
+            x[X_ROT + i] += a * (x[X_CMD + i] - x[X_ROT + i])
+    # What the rotors see, kept for CompiledStand.last_aero (the arithmetic of _rotors).
+    vx = x[0] * wx + x[3] * wy + x[6] * wz
+    vy = x[1] * wx + x[4] * wy + x[7] * wz
+    vz = x[2] * wx + x[5] * wy + x[8] * wz
+    ox = x[X_W]
+    oy = x[X_W + 1]
+    oz = x[X_W + 2]
+    for i in range(4):
+        hx = k[K_HUB + 3 * i]
+        hy = k[K_HUB + 3 * i + 1]
+        hz = k[K_HUB + 3 * i + 2]
+        x[X_SEEN_W + i] = x[X_ROT + i]
+        x[X_SEEN_V + 3 * i] = vx - (oy * hz - oz * hy)
+        x[X_SEEN_V + 3 * i + 1] = vy - (oz * hx - ox * hz)
+        x[X_SEEN_V + 3 * i + 2] = vz - (ox * hy - oy * hx)
+    M0, M1, M2 = _rotors(x, k, wx, wy, wz, ideal)
+    if move:
+        _plant(x, k, M0, M1, M2, dt)
+    return M0, M1, M2
+
+
 @njit("i8(f8[::1], f8[::1], f8[:, ::1], f8[:, ::1], i8, f8, f8[:, ::1])", cache=True)
 def _run(
     x: FloatArray,
@@ -680,6 +735,55 @@ def _compiled_wind(wind: object) -> tuple[tuple[float, float, float], FloatArray
     return (float(s[0]), float(s[1]), float(s[2])), gusts
 
 
+def plant_constants(params: StandParams) -> FloatArray:
+    """The constants vector with the plant, ESC-curve, hub and rotor entries filled (the
+    controller entries are zero): what :func:`_rotors` and :func:`_plant` read. The ESC curve
+    and speeds are computed exactly as :class:`sim.stand.Stand` computes them."""
+    rc = rotor.rotor_constants(params)
+    T0 = params.nominal_thrust_N
+    w_ref = float(rotor.speed_for_thrust(rc, T0))
+    k_still = T0 / (w_ref * w_ref)
+    k = np.zeros(N_CONST)
+    J = params.inertia_kg_m2
+    k[K_J : K_J + 3] = J
+    k[K_IJ : K_IJ + 3] = [1.0 / j for j in J]
+    k[K_ARM] = params.arm_m
+    k[K_CM] = params.torque_coefficient_m
+    k[K_TAU] = params.motor_time_constant_s
+    k[K_KSTILL] = k_still
+    k[K_WMAX] = math.sqrt(params.max_thrust_N / k_still)
+    arm = params.arm_m
+    k[K_HUB : K_HUB + 12] = [arm * c for d in ROTOR_DIRECTIONS_B for c in d]
+    k[K_INV_R] = rc.inv_radius
+    k[K_TF] = rc.thrust_factor
+    k[K_CT0] = rc.ct0
+    k[K_CT2] = rc.ct2
+    k[K_CTL] = rc.ct_lambda
+    k[K_NU0] = rc.nu0_sq
+    k[K_OB0] = rc.omega_beta0_sq
+    k[K_KB] = rc.hinge_spring_Nm_rad
+    k[K_OFFS] = rc.offset_stiffness_kg_m2
+    k[K_SHEAR] = rc.shear_factor
+    k[K_HALFNB] = rc.half_n_blades
+    k[K_RCM] = rc.torque_coefficient_m
+    k[K_SPIN : K_SPIN + 4] = rc.spin
+    k[K_CB] = rc.c_b
+    k[K_CC] = rc.c_c
+    k[K_GJ1] = rc.g_J1
+    k[K_GI0Q] = rc.g_I0_q
+    k[K_CR0] = rc.c_r0
+    k[K_CR0MU2] = rc.c_r0_mu2
+    k[K_GI1] = rc.g_I1
+    k[K_CR2] = rc.c_r2
+    k[K_GI0] = rc.g_I0
+    k[K_K0Q] = rc.K0_q
+    k[K_TWOB1] = rc.two_B1
+    k[K_K0] = rc.K0
+    k[K_K1] = rc.K1
+    k[K_I1] = rc.I1
+    return k
+
+
 class FastStand:
     """One stand in closed loop under Eq. 14, compiled; see the module docstring.
 
@@ -735,23 +839,11 @@ class FastStand:
         self.ideal_esc = ideal_esc
         self.feedforward = feedforward
 
-        # The ESC curve and speeds exactly as Stand computes them.
-        rc = rotor.rotor_constants(params)
+        k = plant_constants(params)
         T0 = params.nominal_thrust_N
-        w_ref = float(rotor.speed_for_thrust(rc, T0))
-        k_still = T0 / (w_ref * w_ref)
+        k_still = float(k[K_KSTILL])
         self.hover_speed_rad_s = math.sqrt(T0 / k_still)
-        self.max_speed_rad_s = math.sqrt(params.max_thrust_N / k_still)
-
-        k = np.zeros(N_CONST)
-        J = params.inertia_kg_m2
-        k[K_J : K_J + 3] = J
-        k[K_IJ : K_IJ + 3] = [1.0 / j for j in J]
-        k[K_ARM] = params.arm_m
-        k[K_CM] = params.torque_coefficient_m
-        k[K_TAU] = params.motor_time_constant_s
-        k[K_KSTILL] = k_still
-        k[K_WMAX] = self.max_speed_rad_s
+        self.max_speed_rad_s = float(k[K_WMAX])
         m = self.model
         k[K_CJ : K_CJ + 3] = m.inertia_kg_m2
         k[K_CARM] = m.arm_m
@@ -769,35 +861,6 @@ class FastStand:
         k[K_RD : K_RD + 9] = np.asarray(sp.R_d, dtype=np.float64).reshape(9)
         k[K_WD : K_WD + 3] = np.asarray(sp.omega_d, dtype=np.float64).reshape(3)
         k[K_DWD : K_DWD + 3] = np.asarray(sp.domega_d, dtype=np.float64).reshape(3)
-        arm = params.arm_m
-        k[K_HUB : K_HUB + 12] = [arm * c for d in ROTOR_DIRECTIONS_B for c in d]
-        k[K_INV_R] = rc.inv_radius
-        k[K_TF] = rc.thrust_factor
-        k[K_CT0] = rc.ct0
-        k[K_CT2] = rc.ct2
-        k[K_CTL] = rc.ct_lambda
-        k[K_NU0] = rc.nu0_sq
-        k[K_OB0] = rc.omega_beta0_sq
-        k[K_KB] = rc.hinge_spring_Nm_rad
-        k[K_OFFS] = rc.offset_stiffness_kg_m2
-        k[K_SHEAR] = rc.shear_factor
-        k[K_HALFNB] = rc.half_n_blades
-        k[K_RCM] = rc.torque_coefficient_m
-        k[K_SPIN : K_SPIN + 4] = rc.spin
-        k[K_CB] = rc.c_b
-        k[K_CC] = rc.c_c
-        k[K_GJ1] = rc.g_J1
-        k[K_GI0Q] = rc.g_I0_q
-        k[K_CR0] = rc.c_r0
-        k[K_CR0MU2] = rc.c_r0_mu2
-        k[K_GI1] = rc.g_I1
-        k[K_CR2] = rc.c_r2
-        k[K_GI0] = rc.g_I0
-        k[K_K0Q] = rc.K0_q
-        k[K_TWOB1] = rc.two_B1
-        k[K_K0] = rc.K0
-        k[K_K1] = rc.K1
-        k[K_I1] = rc.I1
         compiled = _compiled_wind(wind)
         if compiled is None:
             self._gusts = np.zeros((0, N_GUST))
@@ -954,6 +1017,133 @@ class FastStand:
         return float(self._x[X_ANGLE])
 
 
+class CompiledStand(Stand):
+    """:class:`sim.stand.Stand` whose :meth:`advance` runs in the kernels (``sim.plant_core =
+    "compiled"``).
+
+    Per step the motor lag, the rotors (``"bemt"``: blade-element thrust with inflow, flapping
+    hub moments and yaw reaction, in :func:`_rotors`) and the RKMK4 plant step (:func:`_plant`)
+    are one kernel call; with rotor model ``"static"`` the thrusts stay in Python (they are a
+    product each) and only the plant step is compiled. Everything else is the base class: the
+    wind (evaluated in Python, so the wind truth is the same object either way), holding and
+    release, commands, gusts and the sensor models, which read the state this class keeps in
+    the base class's attributes after every step:
+
+    - ``state.R`` is a new (3, 3) array after each plant step, as ``AttitudePlant.step`` makes;
+    - ``state.omega`` is a view of the kernel's state (written in place, as the base class
+      does; writes into it, e.g. a stand kick, reach the next step);
+    - ``rotor_speed_rad_s`` (the same list, updated in place), ``thrust_N`` and ``M_aero_Nm``
+      (tuples of floats) as the base class sets them;
+    - ``last_aero`` (thrust, inflow, flapping angles, β_max, φ_D, moments of each rotor) is
+      computed on demand by :func:`sim.rotor.rotor_aero` from the rotor speeds and the air at
+      each hub the kernel used in its last rotor evaluation, so it costs nothing unless read.
+
+    The trajectory equals the base class's up to rounding (numpy's 3x3 product in the plant
+    against plain products here, at most an ulp of R per step; tests/test_compiled_stand.py).
+    """
+
+    def __init__(
+        self,
+        params: StandParams,
+        initial: InitialCondition | None = None,
+        *,
+        wind: WindField | None = None,
+        sensors: SensorsConfig | None = None,
+        probes: tuple[ProbeModel, ...] = (),
+        imu_rate_hz: float = 800.0,
+        rng: np.random.Generator | None = None,
+        rotor_model: str = "bemt",
+    ) -> None:
+        self._x = np.zeros(N_STAND_STATE)
+        self._k = plant_constants(params)
+        self._omega = self._x[X_W : X_W + 3]
+        self._seen = False
+        super().__init__(
+            params,
+            initial,
+            wind=wind,
+            sensors=sensors,
+            probes=probes,
+            imu_rate_hz=imu_rate_hz,
+            rng=rng,
+            rotor_model=rotor_model,
+        )
+
+    def _load(self) -> FloatArray:
+        """The kernel's state vector with R and Ω of ``self.state`` (which may have been
+        replaced, e.g. by release(), or written into)."""
+        x = self._x
+        st = self.state
+        if st.omega is not self._omega:
+            self._omega[:] = st.omega
+            st.omega = self._omega
+        x[X_R : X_R + 9] = st.R.reshape(9)
+        return x
+
+    def _update_thrust(self, dt: float) -> tuple[float, float, float]:
+        return self._step(dt, False)
+
+    def advance(self, dt: float) -> None:
+        """Advance the stand by ``dt`` seconds (as :meth:`Stand.advance`)."""
+        self._step(dt, not self.held)
+        self.t_s += dt
+
+    def _step(self, dt: float, move: bool) -> tuple[float, float, float]:
+        """Motor lag and rotors over ``dt`` and, with ``move``, the plant step; the moment."""
+        if self.rotor_model == "static":
+            M = Stand._update_thrust(self, dt)
+            if move:
+                x = self._load()
+                _plant(x, self._k, M[0], M[1], M[2], dt)
+                self.state.R = x[X_R : X_R + 9].reshape(3, 3).copy()
+            return M
+        x = self._load()
+        w = self.rotor_speed_rad_s
+        direct = self._direct_thrust
+        if direct is not None:
+            for i in range(4):
+                w[i] = self.speed_for_thrust(direct[i])
+            x[X_THRUST : X_THRUST + 4] = direct
+            lag = False
+            a = 0.0
+        else:
+            lag = dt > 0.0
+            tau = self.params.motor_time_constant_s
+            a = (1.0 if tau <= 0.0 else 1.0 - math.exp(-dt / tau)) if lag else 0.0
+        if not (w[0] >= 0.0 and w[1] >= 0.0 and w[2] >= 0.0 and w[3] >= 0.0):
+            raise ValueError(f"omega_rad_s: rotor speeds must be >= 0, got {w}")
+        x[X_ROT : X_CMD + 4] = w + self.speed_cmd_rad_s
+        wx, wy, wz = self.wind_W()
+        M = _stand_step(x, self._k, wx, wy, wz, a, dt, lag, direct is not None, move)
+        # rotor speeds (4), setpoints (4), e_I (3), t (1), thrusts (4), M_aero (3)
+        out = x[X_ROT : X_MAERO + 3].tolist()
+        w[:] = out[0:4]
+        self.thrust_N = direct if direct is not None else (out[12], out[13], out[14], out[15])
+        self.M_aero_Nm = (out[16], out[17], out[18])
+        self._seen = True
+        if move:
+            self.state.R = x[X_R : X_R + 9].reshape(3, 3).copy()
+        return M
+
+    @property
+    def last_aero(self) -> rotor.RotorAero | None:
+        """The full rotor model's outputs of the last step (as :attr:`Stand.last_aero`)."""
+        if not self._seen:
+            return None
+        x = self._x
+        return rotor.rotor_aero(
+            self._rc,
+            x[X_SEEN_W : X_SEEN_W + 4].copy(),
+            x[X_SEEN_V : X_SEEN_V + 12].reshape(4, 3).copy(),
+        )
+
+    @last_aero.setter
+    def last_aero(self, value: rotor.RotorAero | None) -> None:
+        if value is not None:
+            raise AttributeError("CompiledStand.last_aero is computed from the last step")
+        self._seen = False
+
+
 def compile_kernels() -> float:
     """Compile (or load from numba's cache) every kernel; returns the wall time [s]."""
     t0 = time.perf_counter()
@@ -961,4 +1151,11 @@ def compile_kernels() -> float:
     return time.perf_counter() - t0
 
 
-__all__ = ["FastCoreUnavailable", "FastRun", "FastStand", "compile_kernels"]
+__all__ = [
+    "CompiledStand",
+    "FastCoreUnavailable",
+    "FastRun",
+    "FastStand",
+    "compile_kernels",
+    "plant_constants",
+]
