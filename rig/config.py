@@ -83,6 +83,11 @@ class SetpointConfig:
         InitialCondition(axis_angle_deg=self.axis_angle_deg)  # same checks
 
 
+PLANT_CORES = ("python", "compiled")
+"""Values of ``sim.plant_core``: the simulated stand of dry runs in pure Python, or in the
+compiled kernels of :mod:`sim.fast` (:class:`sim.fast.CompiledStand`)."""
+
+
 @dataclass(frozen=True, slots=True)
 class SimConfig:
     seed: int = field(
@@ -97,6 +102,15 @@ class SimConfig:
             "unit": "",
             "doc": "bemt: blade-element rotors with inflow and flapping; static: T = k ω²",
             "choices": ("bemt", "static"),
+        },
+    )
+    plant_core: str = field(
+        default="python",
+        metadata={
+            "unit": "",
+            "doc": "dry runs' plant: python (sim.stand.Stand); compiled: motor lag, rotors and "
+            'plant step in numba kernels (sim.fast; needs pip install -e ".[fast]")',
+            "choices": PLANT_CORES,
         },
     )
     warmup_s: float = field(

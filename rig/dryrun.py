@@ -25,7 +25,7 @@ from drivers.errors import DeviceTimeout
 from drivers.registry import DeviceContext
 from drivers.twins import WireTwins
 from rig.config import RigConfig, config_hash, to_dict
-from rig.errors import SupervisorError
+from rig.errors import ConfigError, SupervisorError
 from rig.faults import FaultInjector
 from rig.iosink import InlineSink, ProcessSink, Sink
 from rig.preflight import preflight
@@ -210,9 +210,32 @@ def probe_models(cfg: RigConfig) -> tuple[ProbeModel, ...]:
     return tuple(ProbeModel.from_geometry(p) for p in cfg.probe)
 
 
+def stand_class(cfg: RigConfig) -> type[Stand]:
+    """The simulated stand's class for ``sim.plant_core``: :class:`sim.stand.Stand`, or
+    :class:`sim.fast.CompiledStand` (the same stand with its step in numba kernels).
+
+    Raises ConfigError (before anything is opened or commanded) if the compiled core is
+    configured and numba cannot be imported."""
+    if cfg.sim.plant_core != "compiled":
+        return Stand
+    try:
+        from sim.fast import CompiledStand
+    except ImportError as err:
+        cause = err.__cause__ if isinstance(err.__cause__, ImportError) else err
+        missing = isinstance(cause, ModuleNotFoundError) and cause.name == "numba"
+        why = "is not installed" if missing else f"cannot be imported ({cause})"
+        where = f"{cfg.source}: " if cfg.source not in ("(defaults)", "(dict)") else ""
+        raise ConfigError(
+            f'{where}sim.plant_core: "compiled" needs numba, which {why}'.splitlines()[0],
+            hint='pip install -e ".[fast]", or set sim.plant_core = "python"',
+        ) from err
+    return CompiledStand
+
+
 def build_stand(cfg: RigConfig, rng: np.random.Generator, wind: WindField | None = None) -> Stand:
-    """The simulated stand of ``cfg``, held (see the module docstring)."""
-    world = Stand(
+    """The simulated stand of ``cfg`` (its class from ``sim.plant_core``, see
+    :func:`stand_class`), held (see the module docstring)."""
+    world = stand_class(cfg)(
         cfg.plant,
         cfg.sim.initial,
         wind=wind,

@@ -31,7 +31,14 @@ from drivers.errors import DriverUnavailable, RigError
 from drivers.registry import DeviceContext
 from rig.calibration import calibration_path, load_calibration, offsets_for
 from rig.config import DevicesConfig, DeviceSpec, RigConfig, load_config
-from rig.dryrun import build_stand, build_twins, feedforward_for, open_sink, probe_models
+from rig.dryrun import (
+    build_stand,
+    build_twins,
+    feedforward_for,
+    open_sink,
+    probe_models,
+    stand_class,
+)
 from rig.faults import FaultInjector
 from rig.iosink import SinkError
 from rig.live import LiveResult, LiveRunner
@@ -352,6 +359,7 @@ async def realtime_dry_run(
     cfg: RigConfig, config_path: str | None, duration_s: float, log_path: Path | None
 ) -> tuple[LiveResult, Loop]:
     """`rig sim --realtime`: the twin process + the hardware path, operated automatically."""
+    stand_class(cfg)  # a plant core the twin process cannot load is a ConfigError here
     twin = TwinProcess(config_path)
     try:
         # The twin is a Python process sharing the host's cores, not a VN-100 with its own
