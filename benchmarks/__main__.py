@@ -11,6 +11,7 @@ SUITES = {
     "loop": "benchmarks.bench_loop",
     "bus": "benchmarks.bench_bus",
     "sim": "benchmarks.bench_sim",
+    "core": "benchmarks.bench_core",
     "drivers": "benchmarks.bench_drivers",
     "latency": "benchmarks.bench_latency",
 }
