@@ -86,15 +86,22 @@ def bench_rerun_and_report(log: Path) -> list[str]:
     from rig.report import report
 
     out = []
-    r = asyncio.run(rerun(log, None))
-    n = r.ticks / 800
-    out.append(
-        f"re-run of a {n:.0f} s log, no new log   {r.realtime_factor:6.1f}x real time (target 50x)"
-    )
-    r = asyncio.run(rerun(log, log.with_suffix(".rerun.mcap")))
-    out.append(
-        f"re-run of a {n:.0f} s log, new log      {r.realtime_factor:6.1f}x real time (target 50x)"
-    )
+    # The re-run (rig replay --rerun, its fast path) and, in the same run, the same re-run
+    # through the full Loop (devices, asyncio, Loop.process): the reference it must equal.
+    for fast, label in ((True, ""), (False, " via Loop")):
+        r = asyncio.run(rerun(log, None, fast=fast))
+        n = r.ticks / 800
+        us = r.wall_s / r.ticks * 1e6
+        out.append(
+            f"re-run of a {n:.0f} s log, no new log{label:<9}  {r.realtime_factor:6.1f}x real time"
+            f"  {us:6.1f} us/tick  (target 50x)"
+        )
+        r = asyncio.run(rerun(log, log.with_suffix(".rerun.mcap"), fast=fast))
+        us = r.wall_s / r.ticks * 1e6
+        out.append(
+            f"re-run of a {n:.0f} s log, new log{label:<12}  {r.realtime_factor:6.1f}x real time"
+            f"  {us:6.1f} us/tick  (target 50x)"
+        )
     # A 60 s log for the report figure.
     long = log.with_name("long.mcap")
     asyncio.run(run_lockstep(RigConfig(), 60.0, long))

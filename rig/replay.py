@@ -149,25 +149,26 @@ _TOPICS = ["imu", "state", "control", "probes", "esc", "events", "calibration"]
 # and of those only a few fields: typed msgspec structs skip the rest while decoding, and the
 # chunks' message indexes (MCAP MessageIndex records) locate the wanted messages without
 # walking every record of every chunk. Field types are Any: the values are what a plain JSON
-# decode gives (lists, None for a logged NaN), exactly as rig.logio.iter_messages yields them.
+# decode gives (None for a logged NaN), as rig.logio.iter_messages yields them, with the
+# arrays the re-run turns into tuples decoded as tuples.
 
 
 class _ImuRec(msgspec.Struct):
     t_s: Any
     seq: Any
     device_time_ns: Any
-    quaternion_xyzw: Any
-    omega_B_rad_s: Any
-    accel_B_m_s2: Any
+    quaternion_xyzw: tuple[Any, ...]
+    omega_B_rad_s: tuple[Any, ...]
+    accel_B_m_s2: tuple[Any, ...]
 
 
 class _StateRec(msgspec.Struct):
     mode: Any
-    quaternion_d_xyzw: Any
+    quaternion_d_xyzw: tuple[Any, ...]
 
 
 class _ControlRec(msgspec.Struct):
-    thrust_cmd_N: Any
+    thrust_cmd_N: tuple[Any, ...]
 
 
 class _ProbeRec(msgspec.Struct):
@@ -195,6 +196,21 @@ _DECODERS: dict[str, Callable[[Any], Any]] = {
     "events": msgspec.json.decode,
     "calibration": msgspec.json.decode,
 }
+
+_LIST_DECODERS: dict[str, Callable[[Any], Any]] = {
+    "imu": msgspec.json.Decoder(list[_ImuRec]).decode,
+    "state": msgspec.json.Decoder(list[_StateRec]).decode,
+    "control": msgspec.json.Decoder(list[_ControlRec]).decode,
+    "probes": msgspec.json.Decoder(list[_ProbeRec]).decode,
+    "esc": msgspec.json.Decoder(list[_EscRec]).decode,
+    "events": msgspec.json.decode,
+    "calibration": msgspec.json.decode,
+}
+
+
+def _first(e: tuple[int, str, int, Any]) -> int:
+    return e[0]
+
 
 _MAGIC = b"\x89MCAP0\r\n"
 _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_INDEX = 0x04, 0x05, 0x06, 0x07
@@ -265,6 +281,7 @@ def _read_log(path: Path) -> Iterator[tuple[str, int, Any]]:
     buf, channels, chunks = plan
     want = {cid: (t, _DECODERS[t]) for cid, t in channels.items() if t in _DECODERS}
     unpack_msg = _MSG.unpack_from
+    unpack_len = _U64.unpack_from
     for a, b, indexes, trusted in chunks:
         _start, _end, usize, _crc = _CHUNK.unpack_from(buf, a)
         kind, off = _string(buf, a + _CHUNK.size)
@@ -274,17 +291,23 @@ def _read_log(path: Path) -> Iterator[tuple[str, int, Any]]:
             return
         inner = memoryview(_decompress(kind, buf[off : off + rlen], usize))
         if trusted:
-            # Offsets of the wanted messages from the chunk's message indexes, in file order.
-            entries: list[tuple[int, int]] = []
+            # The wanted messages from the chunk's message indexes: each channel's payloads
+            # decoded in one call (as a JSON array), then all of them in file order.
+            entries: list[tuple[int, str, int, Any]] = []
             for cid, ia, ib in indexes:
-                if cid in want:
-                    entries.extend((o, cid) for _t, o in _ENTRY.iter_unpack(buf[ia:ib]))
-            entries.sort()
-            for o, cid in entries:
-                (n,) = _U64.unpack_from(inner, o + 1)
-                _cid, _seq, log_time, _pub = unpack_msg(inner, o + 9)
-                topic, dec = want[cid]
-                yield topic, log_time, dec(inner[o + _MSG_DATA : o + 9 + n])
+                w = want.get(cid)
+                if w is None:
+                    continue
+                topic = w[0]
+                index = list(_ENTRY.iter_unpack(buf[ia:ib]))
+                parts = [
+                    inner[o + _MSG_DATA : o + 9 + unpack_len(inner, o + 1)[0]] for _t, o in index
+                ]
+                recs = _LIST_DECODERS[topic](b"[" + b",".join(parts) + b"]")
+                entries.extend((o, topic, t, r) for (t, o), r in zip(index, recs, strict=True))
+            entries.sort(key=_first)
+            for _o, topic, t, r in entries:
+                yield topic, t, r
             continue
         for op, ra, rb in _records(inner, 0, len(inner)):
             if op == _OP_CHANNEL:
@@ -375,7 +398,13 @@ class _FastTick:
         loop = self.loop
         now = loop.clock.now_ns()
         t_start = now
-        t_s = loop.t_s(imu.t_ns)
+        t0 = loop._t0_ns
+        if t0 is None:
+            t_s = loop.t_s(imu.t_ns)
+            t0 = loop._t0_ns
+            assert t0 is not None
+        else:
+            t_s = (imu.t_ns - t0) * 1e-9  # Loop.t_s
         R = R_flat_from_quat(imu.quaternion_xyzw)
         gb = loop.gyro_bias
         w_meas = imu.omega_B_rad_s
@@ -421,8 +450,6 @@ class _FastTick:
         est = None
         try:
             if loop.wind is not None:
-                t0 = loop._t0_ns
-                assert t0 is not None  # loop.t_s set it
                 readings = [
                     ProbeReading(p.probe, (p.t_ns - t0) * 1e-9, p.differential_pressure_Pa)
                     for p in new_probes
@@ -458,9 +485,11 @@ class _FastTick:
         if sup.mode is Mode.ACTIVE:
             loop.cstate = new_state
         cmd = sup.gate(out.thrust_N)
-        for t in cmd:  # EscBank.command
-            if not (t == t) or t in (math.inf, -math.inf):
-                raise ValueError(f"escs: non-finite thrust command {cmd}")
+        c0, c1, c2, c3 = cmd
+        if not (_INF_N < c0 < _INF and _INF_N < c1 < _INF and _INF_N < c2 < _INF):
+            _non_finite(cmd)  # EscBank.command refuses it (NaN fails the comparisons too)
+        if not _INF_N < c3 < _INF:
+            _non_finite(cmd)
         self.commands.append(cmd)
         t_cmd = loop.clock.now_ns()
         loop.last_output = out
@@ -571,6 +600,13 @@ class _FastTick:
 
 
 _NAN3 = (math.nan, math.nan, math.nan)
+_INF, _INF_N = math.inf, -math.inf
+
+
+def _non_finite(cmd: tuple[float, float, float, float]) -> None:
+    raise ValueError(f"escs: non-finite thrust command {cmd}")
+
+
 _MODES = {m.value: m for m in Mode}
 # Ticks per hand-over to the I/O process when the re-run writes a log (the log is the same).
 _FLUSH_EVERY = 64
@@ -623,24 +659,19 @@ async def rerun(
     g_events: list[dict[str, Any]] = []
     g_cal: list[tuple[int, dict[str, Any]]] = []
 
-    async def run_group() -> None:
-        if sample is None or mode is None:
-            return
+    def begin() -> None:
         # Commands were applied between ticks, before this one (their events are flushed with
-        # this tick); degradation was decided during this tick, for the next one.
+        # this tick).
         for ev in g_events:
             if ev["kind"] == "command":
                 _apply_command(loop, ev)
+        assert sample is not None and mode is not None
         sup.mode = _MODES[mode] if mode in _MODES else Mode(mode)
         loop.set_setpoint_quaternion(q_d)
         clock.t_ns = sample.t_ns
-        if fast_tick is not None:
-            fast_tick.tick(sample, g_probes, g_esc)
-        else:
-            probes.pending = g_probes
-            escs.pending = g_esc
-            imu.next = sample
-            await loop.tick()
+
+    def end() -> None:
+        # Degradation was decided during this tick, for the next one.
         for ev in g_events:
             if ev["kind"] == "degraded":
                 sup.degraded = True
@@ -649,11 +680,29 @@ async def rerun(
         for cal in g_cal:
             _apply_calibration(loop, clock, cal)
 
+    async def run_group() -> None:
+        if sample is None or mode is None:
+            return
+        begin()
+        if fast_tick is not None:
+            fast_tick.tick(sample, g_probes, g_esc)
+        else:
+            probes.pending = g_probes
+            escs.pending = g_esc
+            imu.next = sample
+            await loop.tick()
+        end()
+
     try:
         async with imu, probes, escs:
             for topic, t_ns, d in _read_log(path):
                 if topic == "imu":
-                    await run_group()
+                    if fast_tick is None:
+                        await run_group()
+                    elif sample is not None and mode is not None:
+                        begin()  # run_group without a coroutine per tick
+                        fast_tick.tick(sample, g_probes, g_esc)
+                        end()
                     if not origin_set:
                         loop.set_time_origin(t_ns - round(d.t_s * 1e9))
                         origin_set = True
@@ -661,21 +710,21 @@ async def rerun(
                         t_ns=t_ns,
                         seq=d.seq,
                         device_time_ns=d.device_time_ns,
-                        quaternion_xyzw=tuple(d.quaternion_xyzw),
-                        omega_B_rad_s=tuple(d.omega_B_rad_s),
-                        accel_B_m_s2=tuple(d.accel_B_m_s2),
+                        quaternion_xyzw=d.quaternion_xyzw,
+                        omega_B_rad_s=d.omega_B_rad_s,
+                        accel_B_m_s2=d.accel_B_m_s2,
                     )
                     mode = None
                     q_d = ()
                     g_probes, g_esc, g_events, g_cal = [], [], [], []
                 elif topic == "control":
-                    logged_cmd.append(tuple(d.thrust_cmd_N))
+                    logged_cmd.append(d.thrust_cmd_N)
                 elif sample is None:
                     if topic == "calibration":
                         _apply_calibration(loop, clock, (t_ns, d))
                 elif topic == "state":
                     mode = d.mode
-                    q_d = tuple(d.quaternion_d_xyzw)
+                    q_d = d.quaternion_d_xyzw
                 elif topic == "probes":
                     g_probes.append(
                         ProbeSample(

@@ -103,7 +103,12 @@ async def test_fast_path_without_a_log_gives_the_same_commands(rough: Path) -> N
 
 
 def _plain(d: object) -> object:
-    return msgspec.structs.asdict(d) if isinstance(d, msgspec.Struct) else d
+    """A decoded struct as the dict a plain JSON decode gives (its tuples as lists)."""
+    if isinstance(d, msgspec.Struct):
+        d = msgspec.structs.asdict(d)
+    if isinstance(d, dict):
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+    return d
 
 
 def _same_as_reference(log: Path) -> None:
