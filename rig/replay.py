@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import operator
 import struct
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -208,8 +209,7 @@ _LIST_DECODERS: dict[str, Callable[[Any], Any]] = {
 }
 
 
-def _first(e: tuple[int, str, int, Any]) -> int:
-    return e[0]
+_OFFSET = operator.itemgetter(0)
 
 
 _MAGIC = b"\x89MCAP0\r\n"
@@ -305,7 +305,7 @@ def _read_log(path: Path) -> Iterator[tuple[str, int, Any]]:
                 ]
                 recs = _LIST_DECODERS[topic](b"[" + b",".join(parts) + b"]")
                 entries.extend((o, topic, t, r) for (t, o), r in zip(index, recs, strict=True))
-            entries.sort(key=_first)
+            entries.sort(key=_OFFSET)  # offsets are unique within a chunk
             for _o, topic, t, r in entries:
                 yield topic, t, r
             continue
@@ -498,7 +498,8 @@ class _FastTick:
         seq = loop._seq
         sink = loop.sink
         if sink is None:
-            loop._pending_events.clear()
+            if loop._pending_events:
+                loop._pending_events.clear()
             return
         loop.stats.record(imu, t_start, t_cmd)
         t_ns = imu.t_ns
@@ -706,13 +707,13 @@ async def rerun(
                     if not origin_set:
                         loop.set_time_origin(t_ns - round(d.t_s * 1e9))
                         origin_set = True
-                    sample = ImuSample(
-                        t_ns=t_ns,
-                        seq=d.seq,
-                        device_time_ns=d.device_time_ns,
-                        quaternion_xyzw=d.quaternion_xyzw,
-                        omega_B_rad_s=d.omega_B_rad_s,
-                        accel_B_m_s2=d.accel_B_m_s2,
+                    sample = ImuSample(  # t_ns, seq, device_time_ns, q, omega, accel
+                        t_ns,
+                        d.seq,
+                        d.device_time_ns,
+                        d.quaternion_xyzw,
+                        d.omega_B_rad_s,
+                        d.accel_B_m_s2,
                     )
                     mode = None
                     q_d = ()
