@@ -22,8 +22,14 @@ import numpy as np
 from control import so3
 from control.aero import FlowFeedForward
 from control.estimator import ProbeReading, WindEstimate, WindEstimator, ZeroOffsets
-from control.geometric import ControllerState, ControlModel, ControlOutput, Setpoint, control_step
-from control.so3 import R_from_quat, quat_from_R
+from control.geometric import (
+    ControllerState,
+    ControlModel,
+    ControlOutput,
+    Setpoint,
+    control_step_flat,
+)
+from control.so3 import R_flat_from_quat, R_from_quat, quat_from_R
 from drivers.base import Clock, EscBank, ImuDriver, ProbeArray
 from drivers.registry import DeviceContext, driver_class
 from drivers.samples import ImuSample
@@ -407,12 +413,13 @@ class Loop:
             self.attach_raw_taps()
         t_start = self.clock.now_ns()
         t_s = self.t_s(imu.t_ns)
-        R = R_from_quat(imu.quaternion_xyzw)
+        # R and Ω as plain floats: numpy's per-call cost dominates at 3x3 (control_step_flat).
+        Rf = R_flat_from_quat(imu.quaternion_xyzw)
         gb = self.gyro_bias
         w_meas = imu.omega_B_rad_s
         if gb != (0.0, 0.0, 0.0):
             w_meas = (w_meas[0] - gb[0], w_meas[1] - gb[1], w_meas[2] - gb[2])
-        omega = np.array(w_meas)
+        wx, wy, wz = float(w_meas[0]), float(w_meas[1]), float(w_meas[2])
 
         # Probes and ESC telemetry: whatever arrived since the last tick.
         new_probes = [
@@ -479,8 +486,8 @@ class Loop:
                 else (0.0, 0.0, 0.0)
             )
 
-            out, new_state = control_step(
-                R, omega, self.setpoint, M_ff, self.model, self.params, self.cstate, self.dt
+            out, new_state = control_step_flat(
+                Rf, (wx, wy, wz), self.setpoint, M_ff, self.model, self.params, self.cstate, self.dt
             )
         except Exception as err:  # any controller error stops the motors
             sup.failsafe(t_s, f"controller error: {type(err).__name__}: {err}")
@@ -491,8 +498,8 @@ class Loop:
             self.cstate = new_state
 
         now = self.clock.now_ns()
-        tilt = math.degrees(math.acos(max(-1.0, min(1.0, float(R[2, 2])))))
-        rate = math.sqrt(float(omega @ omega))
+        tilt = math.degrees(math.acos(max(-1.0, min(1.0, Rf[8]))))
+        rate = math.sqrt(wx * wx + wy * wy + wz * wz)
         sup.check(
             t_s,
             Watch(
