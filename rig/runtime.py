@@ -106,7 +106,7 @@ class SummaryTracker:
 
     @property
     def kept_bytes(self) -> int:
-        """Bytes of per-tick data held (bounded by about a fifth of the run's ticks)."""
+        """Bytes of per-tick data held (about an eighth of the run's ticks at most)."""
         return len(self._tail) * self._tail.itemsize
 
     def add(self, t_s: float, error_deg: float) -> None:
@@ -120,10 +120,11 @@ class SummaryTracker:
             self._outside = True
         self._tail.append(e)
         # The steady window starts at ticks - ticks // 10 and only moves forward: drop what is
-        # before it once that is more than what is kept (amortised O(1), at most ~2x the window).
+        # before it once that is a quarter of what is kept (amortised O(1) per tick; the array
+        # holds at most ~1.25x the window, a tenth of the run).
         n = self.ticks
         dead = (n - max(1, n // 10)) - self._tail_start
-        if dead > 1024 and dead > len(self._tail) - dead:
+        if dead > 1024 and 4 * dead > len(self._tail) - dead:
             del self._tail[:dead]
             self._tail_start += dead
         if e > self.peak_error_deg:

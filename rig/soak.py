@@ -1132,7 +1132,7 @@ def render_markdown(r: SoakResult, command: str = "") -> str:
             "",
             "What grows with the run, by design: the loop's run summary"
             " (`rig.runtime.SummaryTracker`) keeps the errors that can still fall in the last"
-            " 10 % of the ticks (for the steady error), at most about a fifth of the run:"
+            " 10 % of the ticks (for the steady error), at most about an eighth of the run:"
             f" {warm.summary_bytes / 2**20:.2f} MiB at warm-up end,"
             f" {last.summary_bytes / 2**20:.2f} MiB at the end. The MCAP writer"
             " (`rig.recorder.McapWriter`) spools its chunk indexes to a temporary file"

@@ -47,6 +47,6 @@ def test_tracker_memory_is_bounded_by_the_steady_window() -> None:
     for i in range(n):
         tr.add(i * 1.25e-3, 0.05 if i % 1000 else 0.2)
     assert tr.ticks == n
-    assert tr.kept_bytes <= 8 * (2 * n // 10 + 1100)  # about a fifth of the run at most
+    assert tr.kept_bytes <= 8 * (n // 8 + 1100)  # an eighth of the run at most
     assert tr.settle_time_s() == (n - 1000 + 1) * 1.25e-3
     assert SummaryTracker().steady_error_deg() != SummaryTracker().steady_error_deg()  # NaN
