@@ -7,6 +7,11 @@ calibration and the accepted commands at the ticks they happened, follows the lo
 supervisor modes (the watchdogs already did their work in the original run), and records a
 new log. It reports how far the new thrust commands are from the logged ones: with the same
 configuration a lockstep log reproduces its commands bit for bit.
+
+By default the ticks run through :class:`_FastTick`, a synchronous copy of what
+``Loop.process`` computes on the same Loop object (no devices or asyncio per tick), fed by a
+reader that decodes only the channels and fields a re-run needs; ``rerun(..., fast=False)``
+drives the Loop itself, the reference (tests/test_replay_fast.py compares the two).
 """
 
 from __future__ import annotations
