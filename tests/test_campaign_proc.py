@@ -19,10 +19,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from fakes import NoProbes, QueueImu, RecordingEscs
 
-from drivers.base import EscBank, ImuDriver, MonotonicClock, ProbeArray
+from drivers.base import MonotonicClock
 from drivers.dronecan.codec import RawCommand, encode
-from drivers.samples import EscTelemetry, ImuSample, ProbeSample
 from rig import campaign_proc
 from rig.bus import BusConfig, RigClient
 from rig.campaign_types import CaseResult
@@ -189,67 +189,6 @@ def test_commands_refused_on_the_bus_reach_the_loop_to_be_logged(tmp_path: Path)
 # --- the live runner on a failing recorder ----------------------------------------------------
 
 
-class _Imu(ImuDriver):
-    driver_name = "test-campaign"
-
-    def __init__(self, clock: MonotonicClock) -> None:
-        super().__init__("imu", clock)
-        self.q: asyncio.Queue[ImuSample] = asyncio.Queue()
-        self.seq = 0
-
-    def push(self) -> None:
-        self.seq += 1
-        now = self.clock.now_ns()
-        omega = (1e-3 * (self.seq % 7), 0.0, 0.0)  # a live sensor's values change
-        self.q.put_nowait(ImuSample(now, self.seq, now, (0.0, 0.0, 0.0, 1.0), omega, (0, 0, 9.8)))
-
-    async def _open_internal(self) -> None:
-        pass
-
-    async def _close_internal(self) -> None:
-        pass
-
-    async def _read_internal(self) -> ImuSample:
-        return await self.q.get()
-
-
-class _Probes(ProbeArray):
-    driver_name = "test-campaign"
-
-    def __init__(self, clock: MonotonicClock) -> None:
-        super().__init__("probes", clock, 0)
-
-    async def _open_internal(self) -> None:
-        pass
-
-    async def _close_internal(self) -> None:
-        pass
-
-    def _poll_internal(self) -> list[ProbeSample]:
-        return []
-
-
-class _Escs(EscBank):
-    driver_name = "test-campaign"
-
-    def __init__(self, clock: MonotonicClock) -> None:
-        super().__init__("escs", clock)
-        self.sent: list[tuple[float, float, float, float]] = []
-
-    async def _open_internal(self) -> None:
-        pass
-
-    async def _close_internal(self) -> None:
-        pass
-
-    def _command_internal(self, thrust_N: tuple[float, float, float, float]) -> None:
-        self.sent.append(thrust_N)
-
-    def _poll_internal(self) -> list[EscTelemetry]:
-        now = self.clock.now_ns()
-        return [EscTelemetry(now, i, 12000.0, 16.0, 1.0, 300.0, 0) for i in range(4)]
-
-
 class _FailingSink:
     """A sink whose recorder fails on request (what ProcessSink.check reports)."""
 
@@ -279,7 +218,7 @@ class _FailingSink:
 async def test_a_failing_recorder_stops_the_motors_and_ends_the_run() -> None:
     cfg = RigConfig()
     clock = MonotonicClock()
-    imu, probes, escs = _Imu(clock), _Probes(clock), _Escs(clock)
+    imu, probes, escs = QueueImu(clock, device_clock=True), NoProbes(clock), RecordingEscs(clock)
     sink = _FailingSink()
     pf = Preflight((PreflightCheck("test", True, "ok"),))
     loop = Loop(cfg, imu, probes, escs, clock=clock, sink=sink, preflight=lambda: pf)

@@ -9,76 +9,13 @@ import signal
 from dataclasses import replace
 
 import pytest
+from fakes import NoProbes, QueueImu, RecordingEscs
 
-from drivers.base import EscBank, ImuDriver, MonotonicClock, ProbeArray
-from drivers.samples import EscTelemetry, ImuSample, ProbeSample
+from drivers.base import MonotonicClock
 from rig.config import RigConfig
 from rig.live import LiveRunner
 from rig.runtime import Loop
 from rig.supervisor import Mode, Preflight, PreflightCheck, Supervisor
-
-LEVEL = (0.0, 0.0, 0.0, 1.0)
-
-
-class QueueImu(ImuDriver):
-    driver_name = "test-queue"
-
-    def __init__(self, clock: MonotonicClock) -> None:
-        super().__init__("imu", clock)
-        self.q: asyncio.Queue[ImuSample] = asyncio.Queue()
-        self.seq = 0
-
-    def push(self, omega: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
-        self.seq += 1
-        # A real gyro is never bit-exact twice (the rig treats a frozen IMU as stuck).
-        w = (omega[0] + 1e-6 * (self.seq % 7), omega[1], omega[2])
-        self.q.put_nowait(ImuSample(self.clock.now_ns(), self.seq, -1, LEVEL, w, (0.0, 0.0, 9.8)))
-
-    async def _open_internal(self) -> None:
-        pass
-
-    async def _close_internal(self) -> None:
-        pass
-
-    async def _read_internal(self) -> ImuSample:
-        return await self.q.get()
-
-
-class NoProbes(ProbeArray):
-    driver_name = "test-none"
-
-    def __init__(self, clock: MonotonicClock) -> None:
-        super().__init__("probes", clock, 0)
-
-    async def _open_internal(self) -> None:
-        pass
-
-    async def _close_internal(self) -> None:
-        pass
-
-    def _poll_internal(self) -> list[ProbeSample]:
-        return []
-
-
-class RecordingEscs(EscBank):
-    driver_name = "test-rec"
-
-    def __init__(self, clock: MonotonicClock) -> None:
-        super().__init__("escs", clock)
-        self.sent: list[tuple[float, float, float, float]] = []
-
-    async def _open_internal(self) -> None:
-        pass
-
-    async def _close_internal(self) -> None:
-        pass
-
-    def _command_internal(self, thrust_N: tuple[float, float, float, float]) -> None:
-        self.sent.append(thrust_N)
-
-    def _poll_internal(self) -> list[EscTelemetry]:
-        now = self.clock.now_ns()
-        return [EscTelemetry(now, i, 12000.0, 16.0, 1.0, 300.0, 0) for i in range(4)]
 
 
 def make(pre_ok: bool = True, imu_timeout_s: float = 0.005) -> tuple[Loop, QueueImu, RecordingEscs]:
