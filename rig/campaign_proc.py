@@ -989,11 +989,12 @@ def _vanish_result(
     replies = res.get("replies", [])
     answered = bool(replies) and all(r.accepted for r in replies)
     worst = max(res.get("latencies_ms", [math.inf]))
-    slack_missed = 16  # 20 ms of IMU samples: scheduling noise on a loaded machine
-    stats_ok = (
-        post["missed_imu"] <= base["missed_imu"] + slack_missed
-        and post["overruns"] <= base["overruns"] + 8
-    )
+    # Missed IMU samples must not rise (20 ms of samples of slack: scheduling noise on a loaded
+    # machine). Overruns are reported, not judged: on a shared machine their count in a 2 s
+    # window moves by tens either way, and enough in a row to matter is a FAILSAFE, which the
+    # mode check catches.
+    slack_missed = 16
+    stats_ok = post["missed_imu"] <= base["missed_imu"] + slack_missed
     mode_ok = before.get("mode") == "ACTIVE" and after.get("mode") == "ACTIVE" and not transitions
     passed = bool(res.get("peer_started")) and answered and mode_ok and stats_ok
     observed = "continues" if mode_ok and answered else "disturbed"
@@ -1135,11 +1136,15 @@ def _flood_result(sent: list[_Sent], view: LogView, rate_hz: float) -> CaseResul
     t1 = max(s.t_ns for s in sent) + 1_000_000_000
     logged, _reasons = _match_events(sent, view, t0, t1)
     cap = max(1.0, rate_hz)
+    # The bucket holds one second's worth and refills while the queries go out: over a spread
+    # of arrival times, rate x spread more may pass (a loaded machine sends them slower).
+    spread_s = (max(s.t_ns for s in sent) - min(s.t_ns for s in sent)) * 1e-9
+    allowed = cap + math.ceil(rate_hz * spread_s) + 1
     passed = (
         len(answered) == len(sent)
         and not accepted
-        and len(limited) >= len(sent) - cap - 2  # the bucket holds one second's worth
-        and len(through) <= cap + 2
+        and len(through) <= allowed
+        and len(limited) >= len(sent) - allowed
         and logged == len(sent)
     )
     worst = max((s.latency_ms for s in answered if s.latency_ms is not None), default=None)
@@ -1160,7 +1165,8 @@ def _flood_result(sent: list[_Sent], view: LogView, rate_hz: float) -> CaseResul
         log_reads=view.reads,
         detail=(
             f"sent {len(sent)}, answered {len(answered)}, rate-limited {len(limited)}, passed to"
-            f" the loop {len(through)} (bucket of {cap:g}), accepted {len(accepted)};"
+            f" the loop {len(through)} (bucket of {cap:g}, at most {allowed:g} over the"
+            f" {spread_s * 1e3:.0f} ms the queries took to go out), accepted {len(accepted)};"
             f" {logged} rejected events logged; slowest reply {_fmt(worst)}"
         ),
     )

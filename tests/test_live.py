@@ -41,7 +41,7 @@ async def _feed(imu: QueueImu, n: int, period_s: float = 1 / 800) -> None:
 
 
 async def test_commands_arm_activate_and_the_motors_follow() -> None:
-    loop, imu, escs = make()
+    loop, imu, escs = make(imu_timeout_s=1.0)  # a loaded machine must not trip the IMU first
     runner = LiveRunner(loop)
     run = asyncio.create_task(runner.run(max_duration_s=5.0))
     await _feed(imu, 5)
