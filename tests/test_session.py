@@ -23,11 +23,18 @@ def _free_port() -> int:
 
 
 def _cfg(tmp: Path) -> Path:
-    """The shipped rig.toml with the bus on a free loopback port (tests may run side by side)."""
+    """The shipped rig.toml with the bus on a free loopback port (tests may run side by side),
+    and SCHED_FIFO for the rig and its twin where this user may have it, as on the stand's
+    computer: a loaded CI machine then cannot starve the twin past a preflight."""
+    from rig.campaign_proc import campaign_priority
+    from rig.config import RigConfig
+
     p = tmp / "rig.toml"
     text = (REPO / "rig.toml").read_text()
-    assert "tcp/127.0.0.1:7447" in text
-    p.write_text(text.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{_free_port()}"))
+    assert "tcp/127.0.0.1:7447" in text and "realtime_priority = 0 " in text
+    text = text.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{_free_port()}")
+    prio = campaign_priority(RigConfig())
+    p.write_text(text.replace("realtime_priority = 0 ", f"realtime_priority = {prio} "))
     return p
 
 
