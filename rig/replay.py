@@ -38,7 +38,6 @@ from rig.commands import decode_command
 from rig.config import RigConfig, from_dict, load_config
 from rig.dryrun import feedforward_for, log_metadata, open_sink, probe_models
 from rig.logio import LogError, iter_messages, read_metadata
-from rig.messages import ControlMsg, EscMsg, ImuMsg, LoopStatsMsg, ProbeMsg, StateMsg, WindMsg
 from rig.runtime import Loop, _failed_output
 from rig.supervisor import Mode, Supervisor, Watch
 
@@ -507,105 +506,10 @@ class _FastTick:
                 loop._pending_events.clear()
             return
         loop.stats.record(imu, t_start, t_cmd)
-        t_ns = imu.t_ns
-        state = StateMsg(
-            t_s=t_s,
-            seq=seq,
-            quaternion_xyzw=imu.quaternion_xyzw,
-            omega_B_rad_s=w_meas,
-            quaternion_d_xyzw=loop._q_d,
-            e_R=out.e_R,
-            e_Omega_rad_s=out.e_Omega_rad_s,
-            psi=out.psi,
-            error_angle_deg=math.degrees(out.error_angle_rad),
-            mode=sup.mode.value,
-        )
-        control = ControlMsg(
-            t_s=t_s,
-            seq=seq,
-            thrust_N=out.thrust_N,
-            thrust_demand_N=out.thrust_demand_N,
-            saturated=out.saturated,
-            v=out.v,
-            v_applied=out.v_applied,
-            delta=out.delta,
-            u=out.u,
-            lemma1_slack_N=out.lemma1_slack_N,
-            prop2_slack_N=out.prop2_slack_N,
-            M_aero_ff_Nm=out.M_aero_ff_Nm,
-            saturation_mode=params.saturation,
-            flow_sensing=use_ff,
-            thrust_cmd_N=cmd,
-            latency_us=(t_cmd - imu.t_ns) * 1e-3,
-        )
-        put = sink.put
-        put(
-            ImuMsg.TOPIC,
-            ImuMsg(
-                t_s,
-                imu.seq,
-                imu.device_time_ns,
-                imu.quaternion_xyzw,
-                imu.omega_B_rad_s,
-                imu.accel_B_m_s2,
-            ),
-            t_ns,
-        )
-        put(StateMsg.TOPIC, state, t_ns)
-        put(ControlMsg.TOPIC, control, t_ns)
-        names = loop._probe_names
-        for p in new_probes:
-            name = names[p.probe] if p.probe < len(names) else str(p.probe)
-            put(
-                ProbeMsg.TOPIC,
-                ProbeMsg(
-                    loop.t_s(p.t_ns),
-                    p.seq,
-                    p.probe,
-                    name,
-                    p.differential_pressure_Pa,
-                    p.temperature_K,
-                ),
-                p.t_ns,
-            )
-        for e in new_esc:
-            put(
-                EscMsg.TOPIC,
-                EscMsg(
-                    loop.t_s(e.t_ns),
-                    e.index,
-                    e.rpm,
-                    e.voltage_V,
-                    e.current_A,
-                    e.temperature_K,
-                    e.error_count,
-                ),
-                e.t_ns,
-            )
-        if est is not None:
-            truth = loop.truth_wind_B() if loop.truth_wind_B is not None else _NAN3
-            put(
-                WindMsg.TOPIC,
-                WindMsg(
-                    t_s,
-                    seq,
-                    est.wind_B_m_s,
-                    est.std_B_m_s,
-                    est.status,
-                    est.n_used,
-                    est.n_rejected,
-                    truth,
-                ),
-                t_ns,
-            )
-        loop.flush_events(t_ns)
-        if seq % loop.STATS_EVERY == 0:
-            put(LoopStatsMsg.TOPIC, loop.stats.message(t_s, sink.dropped), t_ns)
-        if seq % loop.flush_every == 0:
-            sink.flush()
+        state, control = loop.tick_messages(imu, t_s, seq, w_meas, out, use_ff, cmd, t_cmd)
+        loop.put_tick(sink, imu, t_s, seq, state, control, new_probes, new_esc, est)
 
 
-_NAN3 = (math.nan, math.nan, math.nan)
 _INF, _INF_N = math.inf, -math.inf
 
 

@@ -32,7 +32,7 @@ from control.geometric import (
 from control.so3 import R_flat_from_quat, R_from_quat, quat_from_R
 from drivers.base import Clock, EscBank, ImuDriver, ProbeArray
 from drivers.registry import DeviceContext, driver_class
-from drivers.samples import ImuSample
+from drivers.samples import EscTelemetry, ImuSample, ProbeSample
 from rig import commands
 from rig.commands import CommandReply
 from rig.config import RigConfig
@@ -525,6 +525,26 @@ class Loop:
         # --- after the command: messages ------------------------------------------------
         self._seq += 1
         seq = self._seq
+        state, control = self.tick_messages(imu, t_s, seq, w_meas, out, use_ff, cmd, t_cmd)
+        self.summary.update(state, control)
+        sink = self.sink
+        if sink is None:
+            self._pending_events.clear()
+            return
+        self.put_tick(sink, imu, t_s, seq, state, control, new_probes, new_esc, est)
+
+    def tick_messages(
+        self,
+        imu: ImuSample,
+        t_s: float,
+        seq: int,
+        w_meas: tuple[float, float, float],
+        out: ControlOutput,
+        use_ff: bool,
+        cmd: tuple[float, float, float, float],
+        t_cmd: int,
+    ) -> tuple[StateMsg, ControlMsg]:
+        """The state and control messages of one tick (the re-run's fast tick shares these)."""
         state = StateMsg(
             t_s=t_s,
             seq=seq,
@@ -535,7 +555,7 @@ class Loop:
             e_Omega_rad_s=out.e_Omega_rad_s,
             psi=out.psi,
             error_angle_deg=math.degrees(out.error_angle_rad),
-            mode=sup.mode.value,
+            mode=self.supervisor.mode.value,
         )
         control = ControlMsg(
             t_s=t_s,
@@ -555,13 +575,25 @@ class Loop:
             thrust_cmd_N=cmd,
             latency_us=(t_cmd - imu.t_ns) * 1e-3,
         )
-        self.summary.update(state, control)
-        sink = self.sink
-        if sink is None:
-            self._pending_events.clear()
-            return
+        return state, control
+
+    def put_tick(
+        self,
+        sink: Sink,
+        imu: ImuSample,
+        t_s: float,
+        seq: int,
+        state: StateMsg,
+        control: ControlMsg,
+        new_probes: list[ProbeSample],
+        new_esc: list[EscTelemetry],
+        est: WindEstimate | None,
+    ) -> None:
+        """Hand one tick's messages to the sink: the sample, state, control, the new probe and
+        ESC samples, the wind estimate, events, loop statistics every STATS_EVERY ticks."""
         t_ns = imu.t_ns
-        sink.put(
+        put = sink.put
+        put(
             ImuMsg.TOPIC,
             ImuMsg(
                 t_s,
@@ -573,11 +605,11 @@ class Loop:
             ),
             t_ns,
         )
-        sink.put(StateMsg.TOPIC, state, t_ns)
-        sink.put(ControlMsg.TOPIC, control, t_ns)
+        put(StateMsg.TOPIC, state, t_ns)
+        put(ControlMsg.TOPIC, control, t_ns)
         for p in new_probes:
             name = self._probe_names[p.probe] if p.probe < len(self._probe_names) else str(p.probe)
-            sink.put(
+            put(
                 ProbeMsg.TOPIC,
                 ProbeMsg(
                     self.t_s(p.t_ns),
@@ -590,7 +622,7 @@ class Loop:
                 p.t_ns,
             )
         for e in new_esc:
-            sink.put(
+            put(
                 EscMsg.TOPIC,
                 EscMsg(
                     self.t_s(e.t_ns),
@@ -605,7 +637,7 @@ class Loop:
             )
         if est is not None:
             truth = self.truth_wind_B() if self.truth_wind_B is not None else _NAN3
-            sink.put(
+            put(
                 WindMsg.TOPIC,
                 WindMsg(
                     t_s,
@@ -621,7 +653,7 @@ class Loop:
             )
         self.flush_events(t_ns)
         if seq % self.STATS_EVERY == 0:
-            sink.put(LoopStatsMsg.TOPIC, self.stats.message(t_s, sink.dropped), t_ns)
+            put(LoopStatsMsg.TOPIC, self.stats.message(t_s, sink.dropped), t_ns)
         if seq % self.flush_every == 0:
             sink.flush()
 
