@@ -656,6 +656,7 @@ def _realtime_sim(
         "missed_imu": st.missed_imu,
         "overruns": st.overruns,
     }
+    s.close()
     if args.json:
         print(json.dumps(d))
     else:

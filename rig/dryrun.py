@@ -425,7 +425,7 @@ async def run_lockstep(
     wall = time.perf_counter() - wall0
     s = loop.summary
     sim_s = n_ticks * dt_ns * 1e-9
-    return RunSummary(
+    result = RunSummary(
         ticks=s.ticks,
         sim_s=sim_s,
         wall_s=wall,
@@ -445,3 +445,5 @@ async def run_lockstep(
         settle_time_s=s.settle_time_s(),
         scenario=scenario.source if scenario is not None else None,
     )
+    s.close()  # its spool file, if the run was long (the figures stay)
+    return result

@@ -10,12 +10,13 @@ the ESC command is out, so recording and publishing never sit between a sample a
 from __future__ import annotations
 
 import math
+import tempfile
 import time
 from array import array
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
-from typing import Any, ClassVar
+from dataclasses import replace
+from typing import IO, Any, ClassVar
 
 import numpy as np
 
@@ -69,34 +70,53 @@ def control_model(p: StandParams) -> ControlModel:
     )
 
 
-@dataclass(slots=True)
 class SummaryTracker:
     """Running figures of a run, updated every ACTIVE tick (what `rig sim` prints).
 
-    Memory stays bounded by a tenth of the run, not the whole run (an hour at 800 Hz is 2.9M
-    ticks): the settle time is followed as the ticks come, and only the errors that can still
-    be in the last 10 % are kept (``_tail``, from index ``_tail_start`` of the run on), so the
-    steady error is the same sum over the same values as over the full series.
+    Memory does not grow with the run (an hour at 800 Hz is 2.9M ticks): the settle time is
+    followed as the ticks come, and the errors, needed for the steady error (the mean over the
+    last 10 % of a run whose end is not known in advance), are kept in memory up to
+    :data:`IN_MEMORY` of them and beyond that appended to an unlinked temporary file, from
+    which the steady error reads back only the last 10 %. The figures are the same, bit for
+    bit, as over the full series in memory (the same sum over the same values). ``close()``
+    releases the file; the figures stay available.
     """
 
     SETTLE_BAND_DEG: ClassVar[float] = 0.1
+    IN_MEMORY: ClassVar[int] = 1 << 16
+    """Errors kept in memory before they go to the spool file (512 KiB)."""
 
-    ticks: int = 0
-    peak_error_deg: float = 0.0
-    final_error_deg: float = math.nan
-    peak_thrust_N: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
-    _tail: array = field(default_factory=lambda: array("d"))
-    _tail_start: int = 0
-    _settle_s: float = 0.0
-    _outside: bool = False
+    def __init__(self) -> None:
+        self.ticks = 0
+        self.peak_error_deg = 0.0
+        self.final_error_deg = math.nan
+        self.peak_thrust_N = [0.0, 0.0, 0.0, 0.0]
+        self._buf = array("d")  # the errors not yet spooled
+        self._spool: IO[bytes] | None = None
+        self._spooled = 0  # errors in the spool file
+        self._settle_s = 0.0
+        self._outside = False
+        self._closed_steady: float | None = None
 
     def steady_error_deg(self) -> float:
         """Mean error over the last 10 % of the controlled ticks."""
+        if self._closed_steady is not None:
+            return self._closed_steady
         n = self.ticks
         if n == 0:
             return math.nan
         first = n - max(1, n // 10)
-        tail = self._tail[first - self._tail_start :]
+        if first >= self._spooled:
+            tail = self._buf[first - self._spooled :]
+        else:
+            spool = self._spool
+            assert spool is not None
+            spool.flush()
+            spool.seek(first * 8)
+            tail = array("d")
+            tail.frombytes(spool.read((self._spooled - first) * 8))
+            spool.seek(0, 2)
+            tail.extend(self._buf)
         return sum(tail) / len(tail)
 
     def settle_time_s(self) -> float:
@@ -106,8 +126,8 @@ class SummaryTracker:
 
     @property
     def kept_bytes(self) -> int:
-        """Bytes of per-tick data held (about an eighth of the run's ticks at most)."""
-        return len(self._tail) * self._tail.itemsize
+        """Bytes of per-tick data held in memory (at most IN_MEMORY errors)."""
+        return len(self._buf) * self._buf.itemsize
 
     def add(self, t_s: float, error_deg: float) -> None:
         """One controlled tick's error (``update`` calls this; reports feed logged series)."""
@@ -118,18 +138,32 @@ class SummaryTracker:
             self._outside = False
         if e > self.SETTLE_BAND_DEG:
             self._outside = True
-        self._tail.append(e)
-        # The steady window starts at ticks - ticks // 10 and only moves forward: drop what is
-        # before it once that is a quarter of what is kept (amortised O(1) per tick; the array
-        # holds at most ~1.25x the window, a tenth of the run).
-        n = self.ticks
-        dead = (n - max(1, n // 10)) - self._tail_start
-        if dead > 1024 and 4 * dead > len(self._tail) - dead:
-            del self._tail[:dead]
-            self._tail_start += dead
+        buf = self._buf
+        buf.append(e)
+        if len(buf) >= self.IN_MEMORY:
+            self._spill()
         if e > self.peak_error_deg:
             self.peak_error_deg = e
         self.final_error_deg = e
+
+    def _spill(self) -> None:
+        if self._spool is None:
+            self._spool = tempfile.TemporaryFile(prefix="flowrig-summary-")  # noqa: SIM115 (close())
+        self._spool.write(self._buf.tobytes())
+        self._spooled += len(self._buf)
+        self._buf = array("d")
+
+    def close(self) -> None:
+        """Release the spool file; the figures stay (no more ticks may be added)."""
+        if self._spool is not None:
+            self._closed_steady = self.steady_error_deg()
+            self._spool.close()
+            self._spool = None
+
+    def __del__(self) -> None:
+        spool = getattr(self, "_spool", None)
+        if spool is not None:
+            spool.close()
 
     def update(self, state: StateMsg, control: ControlMsg) -> None:
         if state.mode != "ACTIVE":

@@ -1130,13 +1130,13 @@ def render_markdown(r: SoakResult, command: str = "") -> str:
     if last is not None and warm is not None:
         out += [
             "",
-            "What grows with the run, by design: the loop's run summary"
-            " (`rig.runtime.SummaryTracker`) keeps the errors that can still fall in the last"
-            " 10 % of the ticks (for the steady error), at most about an eighth of the run:"
-            f" {warm.summary_bytes / 2**20:.2f} MiB at warm-up end,"
+            "Per-tick data the rig keeps: the loop's run summary"
+            " (`rig.runtime.SummaryTracker`) holds at most 65,536 errors in memory (for the"
+            " steady error) and spools the rest to an unlinked temporary file:"
+            f" {warm.summary_bytes / 2**20:.2f} MiB in memory at warm-up end,"
             f" {last.summary_bytes / 2**20:.2f} MiB at the end. The MCAP writer"
-            " (`rig.recorder.McapWriter`) spools its chunk indexes to a temporary file"
-            " instead of holding them, so the I/O process does not grow with the log.",
+            " (`rig.recorder.McapWriter`) spools its chunk indexes the same way, so the I/O"
+            " process does not grow with the log.",
         ]
     out += [
         "",

@@ -1,10 +1,12 @@
-"""The run summary (rig.runtime.SummaryTracker) keeps a bounded tail yet gives the figures of
-the full series: steady error over the last 10 % of the ticks, the settle time."""
+"""The run summary (rig.runtime.SummaryTracker) holds a bounded number of errors in memory
+(the rest in a spool file) yet gives the figures of the full series: the steady error over the
+last 10 % of the ticks, the settle time."""
 
 from __future__ import annotations
 
 import math
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -32,6 +34,7 @@ def reference(times: list[float], errors: list[float]) -> tuple[float, float]:
 )
 def test_tracker_matches_the_full_series(errors: list[float], every: int) -> None:
     tr = SummaryTracker()
+    tr.IN_MEMORY = 97  # type: ignore[misc]  # small: most of the series goes to the spool
     times = [i * 1.25e-3 for i in range(len(errors))]
     for k, (t, e) in enumerate(zip(times, errors, strict=True), 1):
         tr.add(t, e)
@@ -39,14 +42,20 @@ def test_tracker_matches_the_full_series(errors: list[float], every: int) -> Non
             steady, settle = reference(times[:k], errors[:k])
             assert tr.steady_error_deg() == steady
             assert tr.settle_time_s() == settle
+    tr.close()  # the figures stay
+    assert tr.steady_error_deg() == reference(times, errors)[0]
 
 
-def test_tracker_memory_is_bounded_by_the_steady_window() -> None:
+def test_tracker_memory_is_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(SummaryTracker, "IN_MEMORY", 4096)
     tr = SummaryTracker()
     n = 400_000
     for i in range(n):
         tr.add(i * 1.25e-3, 0.05 if i % 1000 else 0.2)
+        assert tr.kept_bytes < 8 * 4096
     assert tr.ticks == n
-    assert tr.kept_bytes <= 8 * (n // 8 + 1100)  # an eighth of the run at most
     assert tr.settle_time_s() == (n - 1000 + 1) * 1.25e-3
+    tail = [0.05 if i % 1000 else 0.2 for i in range(n - n // 10, n)]
+    assert tr.steady_error_deg() == sum(tail) / len(tail)
+    tr.close()
     assert SummaryTracker().steady_error_deg() != SummaryTracker().steady_error_deg()  # NaN
