@@ -75,16 +75,16 @@ class SummaryTracker:
 
     Memory does not grow with the run (an hour at 800 Hz is 2.9M ticks): the settle time is
     followed as the ticks come, and the errors, needed for the steady error (the mean over the
-    last 10 % of a run whose end is not known in advance), are kept in memory up to
-    :data:`IN_MEMORY` of them and beyond that appended to an unlinked temporary file, from
-    which the steady error reads back only the last 10 %. The figures are the same, bit for
-    bit, as over the full series in memory (the same sum over the same values). ``close()``
-    releases the file; the figures stay available.
+    last 10 % of a run whose end is not known in advance), go to an unlinked temporary file in
+    blocks of :data:`IN_MEMORY`, from which the steady error reads back only the last 10 %. The
+    file is opened with the first tick, so that a run's descriptors stay the same while it
+    runs. The figures are the same, bit for bit, as over the full series in memory (the same sum
+    over the same values). ``close()`` releases the file; the figures stay available.
     """
 
     SETTLE_BAND_DEG: ClassVar[float] = 0.1
-    IN_MEMORY: ClassVar[int] = 1 << 16
-    """Errors kept in memory before they go to the spool file (512 KiB)."""
+    IN_MEMORY: ClassVar[int] = 4096
+    """Errors kept in memory before they go to the spool file (32 KiB)."""
 
     def __init__(self) -> None:
         self.ticks = 0
@@ -140,7 +140,7 @@ class SummaryTracker:
             self._outside = True
         buf = self._buf
         buf.append(e)
-        if len(buf) >= self.IN_MEMORY:
+        if len(buf) >= self.IN_MEMORY or self._spool is None:
             self._spill()
         if e > self.peak_error_deg:
             self.peak_error_deg = e
