@@ -459,8 +459,9 @@ def render_table(
         "How each verdict is reached is in `rig/campaign.py` (in-loop cases, lockstep with the"
         " wire-level twins) and `rig/campaign_proc.py` (whole processes: signals, the recorder,"
         " the disk, Zenoh peers). detect = fault to the supervisor's event; safe = event to the"
-        " first all-zero `esc.RawCommand` on the CAN bus (or to the process stopping, for"
-        " signals). Times in ms.",
+        " first all-zero `esc.RawCommand` on the CAN bus; where the log cannot hold that (the"
+        " recorder killed, the disk full) safe is to the rig process ending, motors stopped on"
+        " the way out. Times in ms.",
         "",
         _scheduling_note(results, base),
         "",
