@@ -261,6 +261,17 @@ def soak_scenario(
     return scenario_from_dict(data, base_cfg, source=f"(soak seed {seed})"), plan
 
 
+def _priority() -> str:
+    """This process's scheduling as measured at report time: nice value and Linux autogroup."""
+    text = f"nice {os.nice(0)}"
+    try:
+        group = Path("/proc/self/autogroup").read_text().split()
+        text += f" (autogroup nice {group[-1]})"
+    except (OSError, IndexError):
+        pass
+    return text
+
+
 def warmup_for(duration_s: float) -> float:
     """The warm-up of the measurements: 10 % of the run, at least 60 s, at most half."""
     return min(max(WARMUP_FRACTION * duration_s, MIN_WARMUP_S), 0.5 * duration_s)
@@ -1079,7 +1090,7 @@ def render_markdown(r: SoakResult, command: str = "") -> str:
         f"| simulated time | {r.duration_s:g} s at {r.rate_hz:g} Hz = {r.steps:,} steps"
         f" (seed {r.seed}) |",
         f"| wall time | {r.wall_s:.1f} s (real-time factor {r.realtime_factor:.2f}x) on a"
-        f" shared 2-core machine, `nice -n 10` |",
+        f" {os.cpu_count()}-CPU machine, {_priority()} |",
         "| devices | the real VN-100 and DroneCAN drivers on their wire-level twins (pty,"
         " virtual CAN bus) |",
         f"| ACTIVE ticks | {r.ticks:,} (+ {a.imu_lost_frames} IMU frames lost) |",
