@@ -37,7 +37,18 @@ from drivers.samples import EscTelemetry, ImuSample, ProbeSample
 from rig.commands import decode_command
 from rig.config import RigConfig, from_dict, load_config
 from rig.dryrun import feedforward_for, log_metadata, open_sink, probe_models
-from rig.logio import LogError, iter_messages, read_metadata
+from rig.logio import (
+    _CHUNK,
+    _MAGIC,
+    _MSG,
+    LogError,
+    _decompress,
+    _records,
+    _string,
+    _Unsupported,
+    iter_messages,
+    read_metadata,
+)
 from rig.runtime import Loop, _failed_output
 from rig.supervisor import Mode, Supervisor, Watch
 
@@ -216,55 +227,13 @@ _LIST_DECODERS: dict[str, Callable[[Any], Any]] = {
 _OFFSET = operator.itemgetter(0)
 
 
-_MAGIC = b"\x89MCAP0\r\n"
 _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_INDEX = 0x04, 0x05, 0x06, 0x07
 _OP_DATA_END, _OP_FOOTER = 0x0F, 0x02
-_REC = struct.Struct("<BQ")
-_MSG = struct.Struct("<HIQQ")
-_CHUNK = struct.Struct("<QQQI")
 _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
 _ENTRY = struct.Struct("<QQ")
 _MSG_DATA = 9 + _MSG.size  # a message record's payload starts here
-
-
-class _Unsupported(Exception):
-    """Something this reader does not handle: use rig.logio.iter_messages."""
-
-
-def _records(buf: bytes | memoryview, start: int, end: int) -> Iterator[tuple[int, int, int]]:
-    """(opcode, content start, content end) of each complete record in buf[start:end]."""
-    off = start
-    unpack = _REC.unpack_from
-    while off + 9 <= end:
-        op, n = unpack(buf, off)
-        body = off + 9
-        if body + n > end:
-            return  # truncated: the writer died inside this record
-        yield op, body, body + n
-        off = body + n
-
-
-def _string(buf: bytes | memoryview, off: int) -> tuple[str, int]:
-    (n,) = _U32.unpack_from(buf, off)
-    off += 4
-    return bytes(buf[off : off + n]).decode(), off + n
-
-
-def _decompress(kind: str, data: bytes, size: int) -> bytes:
-    if kind == "":
-        return data
-    if kind == "zstd":
-        import zstandard
-
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-    if kind == "lz4":
-        import lz4.frame
-
-        out: bytes = lz4.frame.decompress(data)
-        return out
-    raise _Unsupported(kind)
 
 
 def _read_log(path: Path) -> Iterator[tuple[str, int, Any]]:
