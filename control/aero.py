@@ -68,6 +68,15 @@ class FlowFeedForward:
         self._beta_t: tuple[float, ...] = tuple(self._beta.tolist())
         self._phi_t: tuple[float, ...] = tuple(self._phi.tolist())
 
+    @property
+    def k_beta(self) -> float:
+        """The hinge spring k_β (N m/rad) of Eq. 2."""
+        return self._k_beta
+
+    def table_rows(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """The table the lookup interpolates: (speed m/s, β_max rad, φ_D rad)."""
+        return self._speed_t, self._beta_t, self._phi_t
+
     def moment(self, wind_B: tuple[float, float, float]) -> tuple[float, float, float]:
         """Eq. 2 moment (N m) for the estimated relative wind (m/s, body frame).
 

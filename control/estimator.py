@@ -28,6 +28,7 @@ from operator import itemgetter
 from typing import Final, Literal, NamedTuple
 
 import numpy as np
+import numpy.typing as npt
 
 from control.probes import ProbeModel, Vec3
 from control.so3 import FloatArray
@@ -586,6 +587,57 @@ class WindEstimator:
     def wind_B_m_s(self) -> Vec3:
         """The current estimate (m/s, body frame), at the last update's time."""
         return self._w
+
+    def compiled_arrays(
+        self,
+    ) -> tuple[
+        FloatArray,
+        FloatArray,
+        npt.NDArray[np.bool_],
+        FloatArray,
+        FloatArray,
+        npt.NDArray[np.int64],
+        npt.NDArray[np.int64],
+    ]:
+        """The filter as arrays for :func:`control.compiled.rerun_ticks`: (parameters, per-probe
+        rows of direction, r × d, d · induced, 2/(ρC) and zero offset, the in-plane
+        observability of every set of live probes by this filter's own test, the state
+        (wind, covariance, time, whether it has one), the last accepted sample time, the gate
+        streak and the counts of each probe). Copies: the filter itself does not move."""
+        p = self._params
+        ep = np.array(
+            [
+                self._q2,
+                self._r2,
+                self._gate2,
+                self._s2max,
+                p.max_age_s,
+                p.max_speed_m_s,
+                float(p.gate_reopen_count),
+                float(p.min_probes),
+            ]
+        )
+        pr = np.array(
+            [
+                [*self._d[i], *self._rxd[i], self._dind[i], self._k_default[i], self._offsets[i]]
+                for i in range(self._n)
+            ],
+            dtype=np.float64,
+        )
+        inplane = np.array(
+            [self._inplane_observable(mask) for mask in range(1 << self._n)], dtype=np.bool_
+        )
+        t = self._t
+        es = np.array([*self._w, *self._P, 0.0 if t is None else t, 0.0 if t is None else 1.0])
+        return (
+            ep,
+            np.ascontiguousarray(pr),
+            inplane,
+            es,
+            np.array(self._last_ok_t, dtype=np.float64),
+            np.array(self._streak, dtype=np.int64),
+            np.array(self._counts, dtype=np.int64),
+        )
 
     # --- the filter ---------------------------------------------------------------------------
     def update(

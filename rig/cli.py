@@ -176,6 +176,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--config", metavar="PATH", help="re-run with this configuration (default: the logged one)"
     )
     p.add_argument("-o", "--out", metavar="PATH", help="new log (default: LOG with .rerun.mcap)")
+    p.add_argument(
+        "--no-log",
+        action="store_true",
+        help="the comparison only, no new log (runs the compiled kernel where numba is installed)",
+    )
     p.add_argument("--json", action="store_true", help="print the comparison as one JSON object")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     p.set_defaults(func=cmd_replay)
@@ -406,7 +411,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
         n = replay_on_bus(args.log, args.config, args.speed, args.start)
         print(f"replay: published {n} messages", file=sys.stderr)
         return EXIT_OK
-    res = run_rerun(args.log, args.out, args.config).as_dict()
+    if args.no_log and args.out:
+        raise ConfigError("replay: --no-log and --out: choose one")
+    res = run_rerun(args.log, args.out, args.config, log_out=not args.no_log).as_dict()
     if args.json:
         print(json.dumps(res))
     else:
@@ -415,7 +422,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(f"rms thrust diff       {res['rms_thrust_diff_N']:.6g} N")
         print(f"identical commands    {res['identical']}")
         print(f"configuration         {res['config']}")
-        print(f"new log               {res['log']}")
+        print(f"new log               {res['log'] or 'none (--no-log)'}")
+        print(f"computed by           {res['engine']}")
         print(
             f"wall time             {res['wall_s']:.2f} s ({res['realtime_factor']:.1f}x real time)"
         )

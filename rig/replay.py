@@ -129,9 +129,13 @@ class RerunResult:
     config_source: str
     wall_s: float
     realtime_factor: float
+    engine: str = "python"
+    """Which path computed the commands: "compiled" (control.compiled, no new log), "python"
+    (_FastTick) or "loop" (the Loop itself)."""
 
     def as_dict(self) -> dict[str, Any]:
         return {
+            "engine": self.engine,
             "ticks": self.ticks,
             "max_abs_thrust_diff_N": self.max_abs_thrust_diff_N,
             "rms_thrust_diff_N": self.rms_thrust_diff_N,
@@ -492,10 +496,17 @@ _FLUSH_EVERY = 64
 
 
 async def rerun(
-    log: str | Path, out: Path | None, *, config: str | Path | None = None, fast: bool = True
+    log: str | Path,
+    out: Path | None,
+    *,
+    config: str | Path | None = None,
+    fast: bool = True,
+    compiled: bool = True,
 ) -> RerunResult:
     """Re-run ``log``; see the module docstring. ``fast=False`` drives the full Loop (its
-    devices, asyncio and Loop.process) instead of :class:`_FastTick`: the same result."""
+    devices, asyncio and Loop.process) instead of :class:`_FastTick`: the same result. Without
+    a new log (``out`` None) and with numba installed, ``fast`` runs the compiled kernel
+    (:func:`_compiled_rerun`) where it applies, unless ``compiled`` is False."""
     import time
 
     path = Path(log)
@@ -506,6 +517,15 @@ async def rerun(
             raise ConfigError(
                 f"{config}: {len(cfg.probe)} probes configured, the log has {len(base.probe)}"
             )
+    if out is None and fast and compiled:
+        try:
+            import control.compiled  # noqa: F401  # numba loads its cached kernels here
+        except ImportError:
+            pass
+        else:
+            res = _compiled_rerun(path, cfg, time.perf_counter())
+            if res is not None:
+                return res
     clock = ManualClock(0)
     imu, probes, escs = _Imu(clock), _Probes(clock, len(cfg.probe)), _Escs(clock)
     estimator = WindEstimator(probe_models(cfg), cfg.estimator)
@@ -662,6 +682,367 @@ async def rerun(
     )
 
 
+# --- the compiled re-run -------------------------------------------------------------------------
+# A re-run that writes no new log needs only the commands. The log is read into columns (the
+# ticks' samples, modes and setpoints, their new probe samples, the logged commands), a Python
+# pass applies what the reference applies between ticks (commands, setpoints, calibration,
+# degradation) to the same Loop object and cuts the ticks into runs of equal parameters, and
+# control.compiled.rerun_ticks computes each run's commands in one call. Anything this path
+# does not cover returns None before any result is reported, and the re-run goes the reference
+# way (_FastTick), which also raises the reference's errors.
+
+_COLUMN_TOPICS = ("imu", "state", "control", "probes", "events", "calibration")
+
+
+class _ImuCol(msgspec.Struct):
+    t_s: float
+    quaternion_xyzw: tuple[float, float, float, float]
+    omega_B_rad_s: tuple[float, float, float]
+
+
+class _ControlCol(msgspec.Struct):
+    thrust_cmd_N: tuple[float, float, float, float]
+
+
+# Typed where the kernel takes numbers: a null (a logged NaN) or a wrong type is a
+# msgspec.ValidationError, and the log goes the reference way.
+_COLUMN_DECODERS: dict[str, Callable[[Any], Any]] = {
+    "imu": msgspec.json.Decoder(list[_ImuCol]).decode,
+    "state": _LIST_DECODERS["state"],
+    "control": msgspec.json.Decoder(list[_ControlCol]).decode,
+    "probes": _LIST_DECODERS["probes"],
+    "events": msgspec.json.decode,
+    "calibration": msgspec.json.decode,
+}
+
+
+@dataclass(slots=True)
+class _Columns:
+    imu_t_ns: list[int]
+    imu: list[Any]
+    # per message of the other topics, in file order: (tick it belongs to, log time, record)
+    state: list[tuple[int, int, Any]]
+    control: list[Any]
+    probes: list[tuple[int, int, Any]]
+    events: list[tuple[int, int, Any]]
+    calibration: list[tuple[int, int, Any]]
+
+
+def _read_columns(path: Path) -> _Columns | None:
+    """The re-run's topics of a log whose every chunk has trusted message indexes, each message
+    with the tick (the last IMU message before it in file order, -1 before the first) it
+    belongs to; None for any other log."""
+    import numpy as np
+
+    try:
+        plan = _plan(path)
+    except _Unsupported:
+        return None
+    if plan is None:
+        return None
+    buf, channels, chunks = plan
+    if not chunks or not all(trusted for _a, _b, _i, trusted in chunks):
+        return None
+    want = {cid: t for cid, t in channels.items() if t in _COLUMN_TOPICS}
+    keys: dict[str, list[Any]] = {t: [] for t in _COLUMN_TOPICS}
+    stamps: dict[str, list[Any]] = {t: [] for t in _COLUMN_TOPICS}
+    recs: dict[str, list[Any]] = {t: [] for t in _COLUMN_TOPICS}
+    lengths = np.arange(1, 9)
+    for ci, (a, b, indexes, _trusted) in enumerate(chunks):
+        _start, _end, usize, _crc = _CHUNK.unpack_from(buf, a)
+        kind, off = _string(buf, a + _CHUNK.size)
+        (rlen,) = _U64.unpack_from(buf, off)
+        off += 8
+        if off + rlen > b:
+            return None
+        raw = _decompress(kind, buf[off : off + rlen], usize)
+        inner = memoryview(raw)
+        data = np.frombuffer(raw, dtype=np.uint8)
+        for cid, ia, ib in indexes:
+            topic = want.get(cid)
+            if topic is None or ib <= ia:
+                continue
+            # (log time, offset) entries; each record's length is the u64 after its opcode.
+            entry = np.frombuffer(buf, dtype="<u8", count=(ib - ia) // 8, offset=ia).reshape(-1, 2)
+            offsets = entry[:, 1].astype(np.int64)
+            if int(offsets.max()) + _MSG_DATA > len(raw):
+                return None
+            size = data[offsets[:, None] + lengths].view("<u8")[:, 0].astype(np.int64)
+            ends = offsets + 9 + size
+            if int(ends.max()) > len(raw):
+                return None
+            payload = b",".join(
+                map(inner.__getitem__, map(slice, (offsets + _MSG_DATA).tolist(), ends.tolist()))
+            )
+            recs[topic].extend(_COLUMN_DECODERS[topic](b"[" + payload + b"]"))
+            keys[topic].append(offsets + (ci << 40))
+            stamps[topic].append(entry[:, 0].astype(np.int64))
+    order: dict[str, Any] = {}
+    times: dict[str, Any] = {}
+    for t in _COLUMN_TOPICS:
+        k = np.concatenate(keys[t]) if keys[t] else np.zeros(0, dtype=np.int64)
+        ts = np.concatenate(stamps[t]) if stamps[t] else np.zeros(0, dtype=np.int64)
+        if k.size > 1 and not bool(np.all(k[1:] > k[:-1])):
+            o = np.argsort(k, kind="stable")
+            k, ts = k[o], ts[o]
+            recs[t] = [recs[t][i] for i in o.tolist()]
+        order[t] = k
+        times[t] = ts
+    imu_keys = order["imu"]
+
+    def grouped(t: str) -> list[tuple[int, int, Any]]:
+        ticks = (np.searchsorted(imu_keys, order[t], side="right") - 1).tolist()
+        return list(zip(ticks, times[t].tolist(), recs[t], strict=True))
+
+    return _Columns(
+        imu_t_ns=times["imu"].tolist(),
+        imu=recs["imu"],
+        state=grouped("state"),
+        control=[r.thrust_cmd_N for r in recs["control"]],
+        probes=grouped("probes"),
+        events=grouped("events"),
+        calibration=grouped("calibration"),
+    )
+
+
+def compiled_commands(path: Path, cfg: RigConfig) -> tuple[Any, Any, float] | None:
+    """(the re-run's commands, the logged commands, the tick period) from the compiled
+    kernel, as float64 arrays of shape (ticks, 4); None where it does not apply."""
+    import numpy as np
+
+    from control import compiled as cc
+    from control.geometric import _is_level_hold
+
+    n_probes = len(cfg.probe)
+    if n_probes > 16:
+        return None  # the kernel tabulates the 2^n sets of live probes
+    try:
+        cols = _read_columns(path)
+    except msgspec.ValidationError:
+        return None
+    if cols is None or not cols.imu:
+        return None
+    clock = ManualClock(0)
+    estimator = WindEstimator(probe_models(cfg), cfg.estimator)
+    feedforward = feedforward_for(cfg.plant)
+    loop = Loop(
+        cfg,
+        _Imu(clock),
+        _Probes(clock, n_probes),
+        _Escs(clock),
+        clock=clock,
+        sink=None,
+        supervisor_cls=_FollowingSupervisor,
+        wind=estimator,
+        feedforward=feedforward,
+        allow_unsaturated=True,
+    )
+    sup = loop.supervisor
+    n_imu = len(cols.imu)
+    mode_of: list[str | None] = [None] * n_imu
+    qd_of: list[tuple[Any, ...]] = [()] * n_imu
+    for k, _t, r in cols.state:
+        if k >= 0:
+            mode_of[k], qd_of[k] = r.mode, r.quaternion_d_xyzw
+    runnable = [k for k in range(n_imu) if mode_of[k] is not None]
+    if not runnable:
+        return None
+    events: dict[int, list[dict[str, Any]]] = {}
+    for k, _t, ev in cols.events:
+        if k >= 0:
+            events.setdefault(k, []).append(ev)
+    cals: dict[int, list[tuple[int, dict[str, Any]]]] = {}
+    for k, t, d in cols.calibration:
+        if k < 0:
+            _apply_calibration(loop, clock, (t, d))  # before the first sample, as it comes
+        else:
+            cals.setdefault(k, []).append((t, d))
+    first = cols.imu[0]
+    t0 = cols.imu_t_ns[0] - round(first.t_s * 1e9)
+    loop.set_time_origin(t0)
+
+    # New probe samples of each runnable tick (ProbeArray.latest, then the Loop's filter).
+    probes_of: dict[int, list[tuple[int, int, Any]]] = {}
+    for k, t, r in cols.probes:
+        if k >= 0 and mode_of[k] is not None:
+            probes_of.setdefault(k, []).append((r.probe, t, r))
+    m = len(runnable)
+    pptr = np.zeros(m + 1, dtype=np.int64)
+    pidx: list[int] = []
+    pt_ns: list[int] = []
+    pdp: list[float] = []
+    latest: list[tuple[int, Any] | None] = [None] * n_probes
+    seen: dict[int, Any] = {}
+    for j, k in enumerate(runnable):
+        group = probes_of.get(k)
+        if group:
+            for i, t, r in group:
+                if 0 <= i < n_probes:
+                    latest[i] = (t, r)
+            for i, lt in enumerate(latest):
+                if lt is not None and seen.get(i) != lt[1].seq:
+                    seen[i] = lt[1].seq
+                    pidx.append(i)
+                    pt_ns.append(lt[0])
+                    pdp.append(_f(lt[1].differential_pressure_Pa))
+        pptr[j + 1] = len(pidx)
+
+    imu = [cols.imu[k] for k in runnable]
+    quat = np.array([d.quaternion_xyzw for d in imu], dtype=np.float64)
+    omega = np.array([d.omega_B_rad_s for d in imu], dtype=np.float64)
+    if quat.shape != (m, 4) or omega.shape != (m, 3):
+        return None
+    if not (np.isfinite(quat).all() and np.isfinite(omega).all()):
+        return None  # None (a logged NaN) or worse: the reference's errors are its own
+    t_s = (np.array([cols.imu_t_ns[k] for k in runnable], dtype=np.int64) - t0) * 1e-9
+    mode_code = np.zeros(m, dtype=np.int64)
+    degraded = np.zeros(m, dtype=np.bool_)
+    level = np.ones(m, dtype=np.bool_)
+    sp = np.zeros((m, 15), dtype=np.float64)
+
+    def vector() -> tuple[Any, Any]:
+        params = loop.params
+        model = loop.model
+        cp = cc.controller_vector(
+            k_R=params.k_R,
+            k_Omega=params.k_Omega,
+            k_I=params.k_I,
+            integral_limit=params.integral_limit,
+            saturation=params.saturation,
+            flow_sensing=params.flow_sensing,
+            inertia=model.inertia_kg_m2,
+            arm_m=model.arm_m,
+            torque_coefficient_m=model.torque_coefficient_m,
+            nominal_thrust_N=model.nominal_thrust_N,
+            max_thrust_N=model.max_thrust_N,
+            idle_thrust_N=sup.limits.idle_thrust_N,
+            dt=loop.dt,
+            gyro_bias=loop.gyro_bias,
+            feedforward=loop.feedforward,
+        )
+        return cp, estimator.compiled_arrays()[1]
+
+    # Per tick: the mode as a kernel code (Mode() refuses an unknown one, as the reference).
+    codes = {Mode.ACTIVE.value: cc.MODE_ACTIVE, Mode.ARMED.value: cc.MODE_ARMED}
+    modes: list[Any] = [mode_of[k] for k in runnable]
+    for name in set(modes):
+        Mode(name)
+    mode_code[:] = [codes.get(x, cc.MODE_OTHER) for x in modes]
+    # The ticks where the reference changes something between ticks: commands and degradation
+    # (events), calibration, a new setpoint quaternion; and every tick of a setpoint other
+    # than the level hold (its R_dᵀR products are numpy's, per tick).
+    busy = set(events) | set(cals)
+    prev: tuple[Any, ...] | None = None
+    for k in runnable:
+        q = qd_of[k]
+        if q != prev:
+            busy.add(k)
+            prev = q
+    segments: list[tuple[int, Any, Any]] = []
+    current = vector()
+    segments.append((0, *current))
+    level_now = True
+    degraded_now = False
+    for j, k in enumerate(runnable):
+        if k not in busy and level_now:
+            continue
+        evs = events.get(k, ())
+        if evs:
+            for ev in evs:
+                if ev["kind"] == "command":
+                    _apply_command(loop, ev)
+            new = vector()
+            if not (np.array_equal(new[0], current[0]) and np.array_equal(new[1], current[1])):
+                current = new
+                segments.append((j, *current))
+        loop.set_setpoint_quaternion(qd_of[k])
+        setpoint = loop.setpoint
+        level_now = _is_level_hold(setpoint)
+        if not level_now:
+            level[j] = False
+            try:
+                R = R_flat_from_quat(imu[j].quaternion_xyzw)
+            except ValueError:
+                return None
+            E = setpoint.R_d.T @ np.array(R, dtype=float).reshape(3, 3)
+            Et = E.T
+            sp[j, 0:9] = E.reshape(9).tolist()
+            sp[j, 9:12] = (Et @ setpoint.omega_d).tolist()
+            sp[j, 12:15] = (Et @ setpoint.domega_d).tolist()
+        for ev in evs:
+            if ev["kind"] == "degraded":
+                degraded_now = True
+            elif ev["kind"] == "recovered":
+                degraded_now = False
+        if j + 1 < m and degraded_now != bool(degraded[j + 1]):
+            degraded[j + 1 :] = degraded_now  # decided during this tick, for the next ones
+        if k in cals:
+            for cal in cals[k]:
+                _apply_calibration(loop, clock, cal)
+            new = vector()
+            if not (np.array_equal(new[0], current[0]) and np.array_equal(new[1], current[1])):
+                current = new
+                segments.append((j + 1, *current))
+
+    ep, _pr, inplane, es, last_ok, streak, counts = estimator.compiled_arrays()
+    table = cc.feedforward_table(loop.feedforward)
+    e_I = np.array(loop.cstate.e_I, dtype=np.float64)
+    cmd = np.zeros((m, 4), dtype=np.float64)
+    pidx_a = np.array(pidx, dtype=np.int64)
+    pt_a = (np.array(pt_ns, dtype=np.int64) - t0) * 1e-9
+    pdp_a = np.array(pdp, dtype=np.float64)
+    for si, (start, cp, pr) in enumerate(segments):
+        stop = segments[si + 1][0] if si + 1 < len(segments) else m
+        if stop <= start:
+            continue
+        bad = cc.rerun_ticks(
+            start, stop, t_s, quat, omega, mode_code, degraded, level, sp, pptr, pidx_a,
+            pt_a, pdp_a, cp, ep, pr, inplane, table, es, last_ok, streak, counts, e_I, cmd,
+        )  # fmt: skip
+        if bad >= 0:
+            return None
+    logged = np.array(cols.control, dtype=np.float64) if cols.control else np.zeros((0, 4))
+    if logged.ndim != 2 or logged.shape[1] != 4 or not np.isfinite(logged).all():
+        return None
+    return cmd, logged, loop.dt
+
+
+def _compiled_rerun(path: Path, cfg: RigConfig, wall0: float) -> RerunResult | None:
+    """The re-run's result from the compiled kernel, or None where it does not apply."""
+    import time
+
+    import numpy as np
+
+    got = compiled_commands(path, cfg)
+    if got is None:
+        return None
+    cmd, logged, dt = got
+    m = len(cmd)
+    n = min(m, len(logged))
+    if n == 0:
+        raise LogError(f"{path}: no ticks to re-run")
+    same = bool((cmd[:n] == logged[:n]).all())
+    if same:
+        max_diff = rms_diff = 0.0
+    else:
+        diffs = np.abs(cmd[:n] - logged[:n]).max(axis=1).tolist()
+        max_diff = max(diffs)
+        rms_diff = math.sqrt(sum(x * x for x in diffs) / n)
+    wall = time.perf_counter() - wall0
+    sim_s = n * dt
+    return RerunResult(
+        ticks=n,
+        max_abs_thrust_diff_N=max_diff,
+        rms_thrust_diff_N=rms_diff,
+        identical=same and m == len(logged),
+        log=None,
+        config_source=cfg.source,
+        wall_s=wall,
+        realtime_factor=sim_s / wall if wall > 0 else math.inf,
+        engine="compiled",
+    )
+
+
 def _f(x: Any) -> float:
     return math.nan if x is None else float(x)
 
@@ -687,10 +1068,13 @@ def _apply_calibration(loop: Loop, clock: ManualClock, item: tuple[int, dict[str
     loop.set_probe_offsets(offsets, source=f"logged ({d['source']})")
 
 
-def run_rerun(log: str, out: str | None, config: str | None) -> RerunResult:
+def run_rerun(
+    log: str, out: str | None, config: str | None, *, log_out: bool = True
+) -> RerunResult:
+    """``rig replay LOG --rerun``: the new log at ``out`` (default LOG.rerun.mcap), or none."""
     p = Path(log)
-    o = Path(out) if out else p.with_suffix(".rerun.mcap")
+    o = (Path(out) if out else p.with_suffix(".rerun.mcap")) if log_out else None
     return asyncio.run(rerun(p, o, config=config))
 
 
-__all__ = ["RerunResult", "log_metadata", "rerun", "run_rerun"]
+__all__ = ["RerunResult", "compiled_commands", "log_metadata", "rerun", "run_rerun"]

@@ -82,6 +82,29 @@ def test_cli_rerun_json(logged: Path, tmp_path: Path) -> None:
     assert d["max_abs_thrust_diff_N"] == 0.0 and d["ticks"] > 1000 and out.is_file()
 
 
+def test_cli_rerun_without_a_new_log(logged: Path, tmp_path: Path) -> None:
+    def rig(*extra: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "rig", "replay", str(logged), "--rerun", *extra],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            cwd=tmp_path,
+        )
+
+    p = rig("--no-log", "--json")
+    assert p.returncode == 0, p.stderr
+    d = json.loads(p.stdout)
+    assert d["log"] is None and d["identical"] and d["ticks"] > 1000
+    assert d["engine"] in ("compiled", "python")  # compiled where numba is installed
+    assert not logged.with_suffix(".rerun.mcap").exists()
+    p = rig("--no-log")
+    assert p.returncode == 0 and "none (--no-log)" in p.stdout and "computed by" in p.stdout
+    p = rig("--no-log", "-o", str(tmp_path / "x.mcap"))
+    assert p.returncode == 2 and "--no-log and --out" in p.stderr
+    assert not (tmp_path / "x.mcap").exists()
+
+
 def test_cli_rerun_truncated_log_says_what_to_do(logged: Path, tmp_path: Path) -> None:
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(logged.read_bytes()[: logged.stat().st_size // 2])

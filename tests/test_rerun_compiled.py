@@ -1,0 +1,152 @@
+"""The compiled re-run (control.compiled.rerun_ticks behind rig.replay.compiled_commands)
+against the reference: the commands of the Python re-run, bit for bit, on a log that goes
+through every branch the kernel has (warm-up modes, gusts, a setpoint step off level, probe
+drop-outs and the degraded mode, ESC faults, a kick), under other gains and modes."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import random
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("numba")
+
+from control import compiled as cc
+from control.aero import _interp
+from rig.config import RigConfig, load_config
+from rig.dryrun import feedforward_for, run_lockstep
+from rig.logio import iter_messages
+from rig.replay import compiled_commands, logged_config, rerun
+from rig.scenario import scenario_from_dict
+
+ROUGH = {
+    "duration_s": 1.6,
+    "initial": {"axis_angle_deg": [1.0, 0.0, 0.0, 10.0]},
+    "wind": {"gust": [{"amplitude_m_s": 12.0, "duration_s": 0.6, "start_s": 0.2}]},
+    "setpoint": [{"t_s": 0.45, "axis_angle_deg": [0.0, 1.0, 0.0, 6.0]}],
+    "fault": [
+        {"t_s": 0.2, "device": "probe:fore", "kind": "drop", "value": 0.5, "duration_s": 0.4},
+        {"t_s": 0.5, "device": "esc:1", "kind": "drop", "value": 0.3, "duration_s": 0.3},
+        {"t_s": 0.9, "device": "probes", "kind": "silent", "duration_s": 0.3},
+        {"t_s": 1.3, "device": "stand", "kind": "kick", "value": 3.0},
+    ],
+}
+
+VARIANTS: dict[str, tuple[tuple[str, str], ...]] = {
+    "logged": (),
+    "gains": (("k_R = 400.0", "k_R = 150.0"),),
+    "unsaturated": (('saturation = "clip"', 'saturation = "none"'),),
+    "prioritized": (('saturation = "clip"', 'saturation = "prioritized"'),),
+    "noflow": (("flow_sensing = true", "flow_sensing = false"),),
+    "integral": (("k_I = 0.0", "k_I = 800.0"),),
+    "estimator": (
+        ("innovation_gate_sigma = 5.0", "innovation_gate_sigma = 1.5"),
+        ("gate_reopen_count = 10", "gate_reopen_count = 3"),
+        ("min_probes = 3", "min_probes = 2"),
+    ),
+}
+
+
+@pytest.fixture(scope="module")
+def rough(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    sc = scenario_from_dict(ROUGH, RigConfig())
+    log = tmp_path_factory.mktemp("compiled") / "rough.mcap"
+    asyncio.run(run_lockstep(sc.config, sc.duration_s, log, scenario=sc))
+    return log
+
+
+def _variant(tmp: Path, name: str, *edits: tuple[str, str]) -> Path:
+    text = (Path(__file__).parent.parent / "rig.toml").read_text()
+    for old, new in edits:
+        assert old in text
+        text = text.replace(old, new)
+    p = tmp / f"{name}.toml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+async def test_commands_equal_the_python_rerun(rough: Path, tmp_path: Path, variant: str) -> None:
+    config = None if variant == "logged" else _variant(tmp_path, variant, *VARIANTS[variant])
+    # The reference: the Python re-run's new log holds every command it sent.
+    ref = await rerun(rough, tmp_path / "ref.mcap", config=config)
+    assert ref.engine == "python"
+    expected = np.array(
+        [m.data["thrust_cmd_N"] for m in iter_messages(tmp_path / "ref.mcap", ["control"])]
+    )
+    cfg = logged_config(rough) if config is None else load_config(config)
+    got = compiled_commands(rough, cfg)
+    assert got is not None
+    cmd, logged, dt = got
+    assert dt == 1.0 / cfg.loop.rate_hz
+    assert cmd.shape == expected.shape and len(cmd) > 1000
+    assert np.array_equal(cmd, expected)
+    assert len(logged) == len(cmd)
+    # The result the command prints comes from the compiled path and says the same.
+    res = await rerun(rough, None, config=config)
+    assert res.engine == "compiled" and res.log is None
+    assert (res.ticks, res.identical) == (ref.ticks, ref.identical)
+    assert res.max_abs_thrust_diff_N == ref.max_abs_thrust_diff_N
+    assert res.rms_thrust_diff_N == ref.rms_thrust_diff_N
+    if variant in ("gains", "noflow", "integral", "estimator"):
+        assert res.max_abs_thrust_diff_N > 1e-6  # the variant changed the commands
+
+
+async def test_compiled_off_uses_the_python_path(rough: Path) -> None:
+    a = await rerun(rough, None, compiled=False)
+    b = await rerun(rough, None)
+    assert (a.engine, b.engine) == ("python", "compiled")
+    assert a.as_dict() | {"engine": "", "wall_s": 0, "realtime_factor": 0} == b.as_dict() | {
+        "engine": "",
+        "wall_s": 0,
+        "realtime_factor": 0,
+    }
+
+
+def test_a_log_cut_short_is_not_for_the_kernel(rough: Path, tmp_path: Path) -> None:
+    data = rough.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    # Its last chunk's message indexes may be incomplete: the reference reader handles it.
+    assert compiled_commands(cut, logged_config(rough)) is None
+
+
+def test_hypot_is_cpythons() -> None:
+    rng = random.Random(7)
+    values = [0.0, -0.0, 1e-300, 5e-324, 2.2250738585072014e-308, 1e300, 1.7e308, 3.0, 4.0]
+    pairs = [(a, b) for a in values for b in values]
+    for _ in range(200_000):
+        s = 10.0 ** rng.uniform(-8, 3)
+        pairs.append((rng.gauss(0, s), rng.gauss(0, s)))
+    for a, b in pairs:
+        h = cc._hypot(a, b)
+        ref = math.hypot(a, b)
+        if max(abs(a), abs(b)) < 2.2250738585072014e-308 and ref != 0.0:
+            assert h < 1e-6  # subnormal: only the threshold matters (module docstring)
+        else:
+            assert h == ref, (a, b)
+    assert cc._hypot(math.inf, math.nan) == math.inf == math.hypot(math.inf, math.nan)
+    assert math.isnan(cc._hypot(1.0, math.nan))
+
+
+def test_interp_is_the_feedforwards() -> None:
+    speed, beta, _phi = feedforward_for(RigConfig().plant).table_rows()
+    xp, fp = np.array(speed), np.array(beta)
+    rng = random.Random(3)
+    xs = [*speed, -1.0, 0.0, 40.0, 41.0, math.nan, math.inf, -math.inf]
+    xs += [rng.uniform(-2.0, 45.0) for _ in range(20_000)]
+    for x in xs:
+        a, b = cc._interp(x, xp, fp), _interp(x, speed, beta)
+        assert a == b or (math.isnan(a) and math.isnan(b)), x
+
+
+def test_import_without_numba_is_an_import_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "numba", None)
+    monkeypatch.delitem(sys.modules, "control.compiled")
+    with pytest.raises(ImportError, match="flowrig\\[fast\\]"):
+        import control.compiled  # noqa: F401
