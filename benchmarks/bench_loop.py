@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import asyncio
 import os
+import subprocess
+import sys
 import tempfile
 import time
 from dataclasses import replace
@@ -86,25 +88,45 @@ def bench_rerun_and_report(log: Path) -> list[str]:
     from rig.report import report
 
     out = []
-    # The re-run (rig replay --rerun, its fast path) and, in the same run, the same re-run
-    # through the full Loop (devices, asyncio, Loop.process): the reference it must equal.
-    for fast, label in ((True, ""), (False, " via Loop")):
-        r = asyncio.run(rerun(log, None, fast=fast))
+    # The re-run (rig replay --rerun): without a new log on the compiled kernel (numba) and on
+    # the Python fast path; with a new log (the Python fast path feeding the recorder); and, in
+    # the same run, both through the full Loop (devices, asyncio, Loop.process), the reference.
+    runs = (
+        ("no new log, compiled kernel", dict(out=None)),
+        ("no new log, Python", dict(out=None, compiled=False)),
+        ("new log, Python", dict(out=log.with_suffix(".rerun.mcap"))),
+        ("no new log, via Loop", dict(out=None, fast=False)),
+        ("new log, via Loop", dict(out=log.with_suffix(".rerun.mcap"), fast=False)),
+    )
+    for label, kw in runs:
+        r = asyncio.run(rerun(log, **kw))  # type: ignore[arg-type]
         n = r.ticks / 800
         us = r.wall_s / r.ticks * 1e6
         out.append(
-            f"re-run of a {n:.0f} s log, no new log{label:<9}  {r.realtime_factor:6.1f}x real time"
-            f"  {us:6.1f} us/tick  (target 50x)"
+            f"re-run of a {n:.0f} s log, {label:<28} {r.realtime_factor:6.1f}x real time"
+            f"  {us:6.1f} us/tick  engine {r.engine:<8} (target 50x)"
         )
-        r = asyncio.run(rerun(log, log.with_suffix(".rerun.mcap"), fast=fast))
-        us = r.wall_s / r.ticks * 1e6
-        out.append(
-            f"re-run of a {n:.0f} s log, new log{label:<12}  {r.realtime_factor:6.1f}x real time"
-            f"  {us:6.1f} us/tick  (target 50x)"
-        )
-    # A 60 s log for the report figure.
+    # A 60 s log for the report figure, and its re-runs without a new log.
     long = log.with_name("long.mcap")
     asyncio.run(run_lockstep(RigConfig(), 60.0, long))
+    for label, kw in (
+        ("no new log, compiled kernel", dict(out=None)),
+        ("no new log, Python", dict(out=None, compiled=False)),
+    ):
+        r = asyncio.run(rerun(long, **kw))  # type: ignore[arg-type]
+        out.append(
+            f"re-run of a 60 s log, {label:<28} {r.realtime_factor:6.1f}x real time"
+            f"  {r.wall_s / r.ticks * 1e6:6.1f} us/tick  engine {r.engine:<8} (target 50x)"
+        )
+    # What the kernel's module costs a fresh process to load (numba and its cached kernels):
+    # `rig replay --rerun --no-log` pays it once, outside the re-run's own wall time.
+    code = (
+        "import time; t = time.perf_counter(); import control.compiled;"
+        " print(f'{time.perf_counter() - t:.2f}')"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    took = p.stdout.strip() or p.stderr.strip().splitlines()[-1]
+    out.append(f"loading control.compiled in a new process  {took} s")
     t = time.perf_counter()
     report([long], long.parent / "report")
     took = time.perf_counter() - t

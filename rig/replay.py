@@ -170,10 +170,11 @@ _TOPICS = ["imu", "state", "control", "probes", "esc", "events", "calibration"]
 # chunks' message indexes (MCAP MessageIndex records) locate the wanted messages without
 # walking every record of every chunk. Field types are Any: the values are what a plain JSON
 # decode gives (None for a logged NaN), as rig.logio.iter_messages yields them, with the
-# arrays the re-run turns into tuples decoded as tuples.
+# arrays the re-run turns into tuples decoded as tuples. gc=False: decoded JSON holds no
+# cycles, so the collector need not track (and walk) tens of thousands of records.
 
 
-class _ImuRec(msgspec.Struct):
+class _ImuRec(msgspec.Struct, gc=False):
     t_s: Any
     seq: Any
     device_time_ns: Any
@@ -182,23 +183,23 @@ class _ImuRec(msgspec.Struct):
     accel_B_m_s2: tuple[Any, ...]
 
 
-class _StateRec(msgspec.Struct):
+class _StateRec(msgspec.Struct, gc=False):
     mode: Any
     quaternion_d_xyzw: tuple[Any, ...]
 
 
-class _ControlRec(msgspec.Struct):
+class _ControlRec(msgspec.Struct, gc=False):
     thrust_cmd_N: tuple[Any, ...]
 
 
-class _ProbeRec(msgspec.Struct):
+class _ProbeRec(msgspec.Struct, gc=False):
     seq: Any
     probe: Any
     differential_pressure_Pa: Any
     temperature_K: Any
 
 
-class _EscRec(msgspec.Struct):
+class _EscRec(msgspec.Struct, gc=False):
     index: Any
     rpm: Any
     voltage_V: Any
@@ -679,6 +680,7 @@ async def rerun(
         config_source=cfg.source,
         wall_s=wall,
         realtime_factor=sim_s / wall if wall > 0 else math.inf,
+        engine="python" if fast_tick is not None else "loop",
     )
 
 
@@ -694,44 +696,57 @@ async def rerun(
 _COLUMN_TOPICS = ("imu", "state", "control", "probes", "events", "calibration")
 
 
-class _ImuCol(msgspec.Struct):
+class _ImuCol(msgspec.Struct, gc=False):
     t_s: float
     quaternion_xyzw: tuple[float, float, float, float]
     omega_B_rad_s: tuple[float, float, float]
 
 
-class _ControlCol(msgspec.Struct):
+class _ControlCol(msgspec.Struct, gc=False):
     thrust_cmd_N: tuple[float, float, float, float]
 
 
+class _StateCol(msgspec.Struct, gc=False):
+    mode: str
+    quaternion_d_xyzw: tuple[float, float, float, float]
+
+
+class _ProbeCol(msgspec.Struct, gc=False):
+    seq: int
+    probe: int
+    differential_pressure_Pa: float | None
+
+
 # Typed where the kernel takes numbers: a null (a logged NaN) or a wrong type is a
-# msgspec.ValidationError, and the log goes the reference way.
+# msgspec.ValidationError, and the log goes the reference way. gc=False: these hold numbers
+# only (no cycles), and untracked they cost the collector nothing while a log is decoded.
 _COLUMN_DECODERS: dict[str, Callable[[Any], Any]] = {
     "imu": msgspec.json.Decoder(list[_ImuCol]).decode,
-    "state": _LIST_DECODERS["state"],
+    "state": msgspec.json.Decoder(list[_StateCol]).decode,
     "control": msgspec.json.Decoder(list[_ControlCol]).decode,
-    "probes": _LIST_DECODERS["probes"],
+    "probes": msgspec.json.Decoder(list[_ProbeCol]).decode,
     "events": msgspec.json.decode,
     "calibration": msgspec.json.decode,
 }
 
 
 @dataclass(slots=True)
-class _Columns:
-    imu_t_ns: list[int]
-    imu: list[Any]
-    # per message of the other topics, in file order: (tick it belongs to, log time, record)
-    state: list[tuple[int, int, Any]]
-    control: list[Any]
-    probes: list[tuple[int, int, Any]]
-    events: list[tuple[int, int, Any]]
-    calibration: list[tuple[int, int, Any]]
+class _Topic:
+    """One topic's messages in file order: the tick each belongs to (the last IMU message
+    before it; -1 before the first), log times (int64 arrays) and decoded records."""
+
+    tick: Any
+    t_ns: Any
+    recs: list[Any]
 
 
-def _read_columns(path: Path) -> _Columns | None:
-    """The re-run's topics of a log whose every chunk has trusted message indexes, each message
-    with the tick (the last IMU message before it in file order, -1 before the first) it
-    belongs to; None for any other log."""
+# Decompressed chunk bytes decoded together: one JSON-array decode per channel and batch.
+_BATCH_BYTES = 8 << 20
+
+
+def _read_columns(path: Path) -> dict[str, _Topic] | None:
+    """The re-run's topics of a log whose every chunk has trusted message indexes; None for
+    any other log (or an index that points outside its chunk)."""
     import numpy as np
 
     try:
@@ -748,6 +763,46 @@ def _read_columns(path: Path) -> _Columns | None:
     stamps: dict[str, list[Any]] = {t: [] for t in _COLUMN_TOPICS}
     recs: dict[str, list[Any]] = {t: [] for t in _COLUMN_TOPICS}
     lengths = np.arange(1, 9)
+    batch: list[bytes] = []
+    batch_chunk: list[int] = []
+    # per topic: (position in the batch, the chunk's message index entries for it)
+    batch_index: dict[str, list[tuple[int, bytes]]] = {t: [] for t in _COLUMN_TOPICS}
+
+    def decode_batch() -> bool:
+        big = b"".join(batch)
+        sizes = np.array([len(x) for x in batch], dtype=np.int64)
+        bases = np.concatenate(([0], np.cumsum(sizes)[:-1]))
+        data = np.frombuffer(big, dtype=np.uint8)
+        view = memoryview(big)
+        for topic, items in batch_index.items():
+            if not items:
+                continue
+            where = [c for c, _ix in items]
+            counts = [len(ix) // 16 for _c, ix in items]
+            entry = np.frombuffer(b"".join(ix for _c, ix in items), dtype="<u8").reshape(-1, 2)
+            offsets = entry[:, 1].astype(np.int64)
+            base = np.repeat(bases[where], counts)
+            limit = base + np.repeat(sizes[where], counts)
+            start = base + offsets
+            if bool((offsets < 0).any()) or bool((start + _MSG_DATA > limit).any()):
+                return False
+            size = data[start[:, None] + lengths].view("<u8")[:, 0].astype(np.int64)
+            end = start + 9 + size
+            if bool((size < _MSG.size).any()) or bool((end > limit).any()):
+                return False
+            payload = b",".join(
+                map(view.__getitem__, map(slice, (start + _MSG_DATA).tolist(), end.tolist()))
+            )
+            recs[topic].extend(_COLUMN_DECODERS[topic](b"[" + payload + b"]"))
+            chunk_no = np.repeat(np.array(batch_chunk, dtype=np.int64)[where], counts)
+            keys[topic].append((chunk_no << 40) + offsets)
+            stamps[topic].append(entry[:, 0].astype(np.int64))
+            items.clear()
+        batch.clear()
+        batch_chunk.clear()
+        return True
+
+    held = 0
     for ci, (a, b, indexes, _trusted) in enumerate(chunks):
         _start, _end, usize, _crc = _CHUNK.unpack_from(buf, a)
         kind, off = _string(buf, a + _CHUNK.size)
@@ -756,53 +811,37 @@ def _read_columns(path: Path) -> _Columns | None:
         if off + rlen > b:
             return None
         raw = _decompress(kind, buf[off : off + rlen], usize)
-        inner = memoryview(raw)
-        data = np.frombuffer(raw, dtype=np.uint8)
-        for cid, ia, ib in indexes:
-            topic = want.get(cid)
-            if topic is None or ib <= ia:
-                continue
-            # (log time, offset) entries; each record's length is the u64 after its opcode.
-            entry = np.frombuffer(buf, dtype="<u8", count=(ib - ia) // 8, offset=ia).reshape(-1, 2)
-            offsets = entry[:, 1].astype(np.int64)
-            if int(offsets.max()) + _MSG_DATA > len(raw):
+        mine = [(want[cid], ia, ib) for cid, ia, ib in indexes if cid in want and ib > ia]
+        if not mine:
+            continue
+        pos = len(batch)
+        batch.append(raw)
+        batch_chunk.append(ci)
+        for topic, ia, ib in mine:
+            if (ib - ia) % 16:
                 return None
-            size = data[offsets[:, None] + lengths].view("<u8")[:, 0].astype(np.int64)
-            ends = offsets + 9 + size
-            if int(ends.max()) > len(raw):
+            batch_index[topic].append((pos, buf[ia:ib]))
+        held += len(raw)
+        if held >= _BATCH_BYTES:
+            if not decode_batch():
                 return None
-            payload = b",".join(
-                map(inner.__getitem__, map(slice, (offsets + _MSG_DATA).tolist(), ends.tolist()))
-            )
-            recs[topic].extend(_COLUMN_DECODERS[topic](b"[" + payload + b"]"))
-            keys[topic].append(offsets + (ci << 40))
-            stamps[topic].append(entry[:, 0].astype(np.int64))
-    order: dict[str, Any] = {}
-    times: dict[str, Any] = {}
+            held = 0
+    if batch and not decode_batch():
+        return None
+    out: dict[str, _Topic] = {}
     for t in _COLUMN_TOPICS:
         k = np.concatenate(keys[t]) if keys[t] else np.zeros(0, dtype=np.int64)
         ts = np.concatenate(stamps[t]) if stamps[t] else np.zeros(0, dtype=np.int64)
+        r = recs[t]
         if k.size > 1 and not bool(np.all(k[1:] > k[:-1])):
             o = np.argsort(k, kind="stable")
             k, ts = k[o], ts[o]
-            recs[t] = [recs[t][i] for i in o.tolist()]
-        order[t] = k
-        times[t] = ts
-    imu_keys = order["imu"]
-
-    def grouped(t: str) -> list[tuple[int, int, Any]]:
-        ticks = (np.searchsorted(imu_keys, order[t], side="right") - 1).tolist()
-        return list(zip(ticks, times[t].tolist(), recs[t], strict=True))
-
-    return _Columns(
-        imu_t_ns=times["imu"].tolist(),
-        imu=recs["imu"],
-        state=grouped("state"),
-        control=[r.thrust_cmd_N for r in recs["control"]],
-        probes=grouped("probes"),
-        events=grouped("events"),
-        calibration=grouped("calibration"),
-    )
+            r = [r[i] for i in o.tolist()]
+        out[t] = _Topic(k, ts, r)
+    imu_keys = out["imu"].tick
+    for t in _COLUMN_TOPICS:
+        out[t].tick = np.searchsorted(imu_keys, out[t].tick, side="right") - 1
+    return out
 
 
 def compiled_commands(path: Path, cfg: RigConfig) -> tuple[Any, Any, float] | None:
@@ -820,7 +859,7 @@ def compiled_commands(path: Path, cfg: RigConfig) -> tuple[Any, Any, float] | No
         cols = _read_columns(path)
     except msgspec.ValidationError:
         return None
-    if cols is None or not cols.imu:
+    if cols is None or not cols["imu"].recs:
         return None
     clock = ManualClock(0)
     estimator = WindEstimator(probe_models(cfg), cfg.estimator)
@@ -838,63 +877,76 @@ def compiled_commands(path: Path, cfg: RigConfig) -> tuple[Any, Any, float] | No
         allow_unsaturated=True,
     )
     sup = loop.supervisor
-    n_imu = len(cols.imu)
-    mode_of: list[str | None] = [None] * n_imu
-    qd_of: list[tuple[Any, ...]] = [()] * n_imu
-    for k, _t, r in cols.state:
-        if k >= 0:
-            mode_of[k], qd_of[k] = r.mode, r.quaternion_d_xyzw
-    runnable = [k for k in range(n_imu) if mode_of[k] is not None]
+    imu_all, state = cols["imu"], cols["state"]
+    n_imu = len(imu_all.recs)
+    # The mode and setpoint of each tick: its (last) state message; a tick without one is not
+    # run (the reference skips it, with its events and calibration).
+    if np.array_equal(state.tick, np.arange(n_imu)):
+        mode_of: list[Any] = [r.mode for r in state.recs]
+        qd_of: list[Any] = [r.quaternion_d_xyzw for r in state.recs]
+        runnable = list(range(n_imu))
+    else:
+        mode_of, qd_of = [None] * n_imu, [()] * n_imu
+        for k, r in zip(state.tick.tolist(), state.recs, strict=True):
+            if k >= 0:
+                mode_of[k], qd_of[k] = r.mode, r.quaternion_d_xyzw
+        runnable = [k for k in range(n_imu) if mode_of[k] is not None]
     if not runnable:
         return None
     events: dict[int, list[dict[str, Any]]] = {}
-    for k, _t, ev in cols.events:
+    for k, ev in zip(cols["events"].tick.tolist(), cols["events"].recs, strict=True):
         if k >= 0:
             events.setdefault(k, []).append(ev)
     cals: dict[int, list[tuple[int, dict[str, Any]]]] = {}
-    for k, t, d in cols.calibration:
+    cal_topic = cols["calibration"]
+    for k, t, d in zip(
+        cal_topic.tick.tolist(), cal_topic.t_ns.tolist(), cal_topic.recs, strict=True
+    ):
         if k < 0:
             _apply_calibration(loop, clock, (t, d))  # before the first sample, as it comes
         else:
             cals.setdefault(k, []).append((t, d))
-    first = cols.imu[0]
-    t0 = cols.imu_t_ns[0] - round(first.t_s * 1e9)
+    imu_t_ns = imu_all.t_ns
+    t0 = int(imu_t_ns[0]) - round(imu_all.recs[0].t_s * 1e9)
     loop.set_time_origin(t0)
 
-    # New probe samples of each runnable tick (ProbeArray.latest, then the Loop's filter).
-    probes_of: dict[int, list[tuple[int, int, Any]]] = {}
-    for k, t, r in cols.probes:
-        if k >= 0 and mode_of[k] is not None:
-            probes_of.setdefault(k, []).append((r.probe, t, r))
+    # New probe samples of each runnable tick (ProbeArray.latest, then the Loop's filter):
+    # of each probe's arrivals in a tick the last one, and only if its seq is not the one the
+    # loop saw last for that probe; in probe order within the tick.
     m = len(runnable)
-    pptr = np.zeros(m + 1, dtype=np.int64)
-    pidx: list[int] = []
-    pt_ns: list[int] = []
-    pdp: list[float] = []
-    latest: list[tuple[int, Any] | None] = [None] * n_probes
-    seen: dict[int, Any] = {}
-    for j, k in enumerate(runnable):
-        group = probes_of.get(k)
-        if group:
-            for i, t, r in group:
-                if 0 <= i < n_probes:
-                    latest[i] = (t, r)
-            for i, lt in enumerate(latest):
-                if lt is not None and seen.get(i) != lt[1].seq:
-                    seen[i] = lt[1].seq
-                    pidx.append(i)
-                    pt_ns.append(lt[0])
-                    pdp.append(_f(lt[1].differential_pressure_Pa))
-        pptr[j + 1] = len(pidx)
+    row = np.full(n_imu, -1, dtype=np.int64)
+    row[runnable] = np.arange(m)
+    pr_all = cols["probes"]
+    p_tick = pr_all.tick
+    p_probe = np.array([r.probe for r in pr_all.recs], dtype=np.int64)
+    p_seq = np.array([r.seq for r in pr_all.recs], dtype=np.int64)
+    p_dp = np.array([r.differential_pressure_Pa for r in pr_all.recs], dtype=np.float64)
+    p_row = np.where(p_tick >= 0, row[np.maximum(p_tick, 0)], -1)
+    sel = np.nonzero((p_row >= 0) & (p_probe >= 0) & (p_probe < n_probes))[0]
+    key = p_row[sel] * n_probes + p_probe[sel]
+    sel = sel[np.argsort(key, kind="stable")]
+    key = p_row[sel] * n_probes + p_probe[sel]
+    sel = sel[np.r_[key[1:] != key[:-1], True]] if sel.size else sel  # last per (tick, probe)
+    by_probe = sel[np.lexsort((p_row[sel], p_probe[sel]))]
+    fresh = np.ones(by_probe.size, dtype=np.bool_)
+    if by_probe.size > 1:
+        same_probe = p_probe[by_probe[1:]] == p_probe[by_probe[:-1]]
+        fresh[1:] = ~(same_probe & (p_seq[by_probe[1:]] == p_seq[by_probe[:-1]]))
+    sel = np.sort(by_probe[fresh])  # file order of the kept samples...
+    sel = sel[np.lexsort((p_probe[sel], p_row[sel]))]  # ...as (tick, probe index)
+    pptr = np.concatenate(([0], np.cumsum(np.bincount(p_row[sel], minlength=m), dtype=np.int64)))
+    pidx_a = p_probe[sel]
+    pt_a = (pr_all.t_ns[sel] - t0) * 1e-9
+    pdp_a = p_dp[sel]
 
-    imu = [cols.imu[k] for k in runnable]
+    imu = imu_all.recs if m == n_imu else [imu_all.recs[k] for k in runnable]
     quat = np.array([d.quaternion_xyzw for d in imu], dtype=np.float64)
     omega = np.array([d.omega_B_rad_s for d in imu], dtype=np.float64)
     if quat.shape != (m, 4) or omega.shape != (m, 3):
         return None
     if not (np.isfinite(quat).all() and np.isfinite(omega).all()):
-        return None  # None (a logged NaN) or worse: the reference's errors are its own
-    t_s = (np.array([cols.imu_t_ns[k] for k in runnable], dtype=np.int64) - t0) * 1e-9
+        return None  # inf or worse: the reference's errors are its own
+    t_s = ((imu_t_ns if m == n_imu else imu_t_ns[runnable]) - t0) * 1e-9
     mode_code = np.zeros(m, dtype=np.int64)
     degraded = np.zeros(m, dtype=np.bool_)
     level = np.ones(m, dtype=np.bool_)
@@ -988,9 +1040,6 @@ def compiled_commands(path: Path, cfg: RigConfig) -> tuple[Any, Any, float] | No
     table = cc.feedforward_table(loop.feedforward)
     e_I = np.array(loop.cstate.e_I, dtype=np.float64)
     cmd = np.zeros((m, 4), dtype=np.float64)
-    pidx_a = np.array(pidx, dtype=np.int64)
-    pt_a = (np.array(pt_ns, dtype=np.int64) - t0) * 1e-9
-    pdp_a = np.array(pdp, dtype=np.float64)
     for si, (start, cp, pr) in enumerate(segments):
         stop = segments[si + 1][0] if si + 1 < len(segments) else m
         if stop <= start:
@@ -1001,7 +1050,8 @@ def compiled_commands(path: Path, cfg: RigConfig) -> tuple[Any, Any, float] | No
         )  # fmt: skip
         if bad >= 0:
             return None
-    logged = np.array(cols.control, dtype=np.float64) if cols.control else np.zeros((0, 4))
+    ctl = cols["control"].recs
+    logged = np.array([r.thrust_cmd_N for r in ctl], dtype=np.float64) if ctl else np.zeros((0, 4))
     if logged.ndim != 2 or logged.shape[1] != 4 or not np.isfinite(logged).all():
         return None
     return cmd, logged, loop.dt
@@ -1013,7 +1063,12 @@ def _compiled_rerun(path: Path, cfg: RigConfig, wall0: float) -> RerunResult | N
 
     import numpy as np
 
-    got = compiled_commands(path, cfg)
+    try:
+        got = compiled_commands(path, cfg)
+    except (ValueError, TypeError, OverflowError):
+        # A log the columns cannot hold (a seq beyond int64, a mode the supervisor does not
+        # know, a command the loop refuses): the reference path raises what it raises.
+        return None
     if got is None:
         return None
     cmd, logged, dt = got
