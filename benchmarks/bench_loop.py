@@ -11,6 +11,7 @@ import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -91,7 +92,7 @@ def bench_rerun_and_report(log: Path) -> list[str]:
     # The re-run (rig replay --rerun): without a new log on the compiled kernel (numba) and on
     # the Python fast path; with a new log (the Python fast path feeding the recorder); and, in
     # the same run, both through the full Loop (devices, asyncio, Loop.process), the reference.
-    runs = (
+    runs: tuple[tuple[str, dict[str, Any]], ...] = (
         ("no new log, compiled kernel", dict(out=None)),
         ("no new log, Python", dict(out=None, compiled=False)),
         ("new log, Python", dict(out=log.with_suffix(".rerun.mcap"))),
@@ -99,7 +100,7 @@ def bench_rerun_and_report(log: Path) -> list[str]:
         ("new log, via Loop", dict(out=log.with_suffix(".rerun.mcap"), fast=False)),
     )
     for label, kw in runs:
-        r = asyncio.run(rerun(log, **kw))  # type: ignore[arg-type]
+        r = asyncio.run(rerun(log, **kw))
         n = r.ticks / 800
         us = r.wall_s / r.ticks * 1e6
         out.append(
@@ -109,11 +110,12 @@ def bench_rerun_and_report(log: Path) -> list[str]:
     # A 60 s log for the report figure, and its re-runs without a new log.
     long = log.with_name("long.mcap")
     asyncio.run(run_lockstep(RigConfig(), 60.0, long))
-    for label, kw in (
+    long_runs: tuple[tuple[str, dict[str, Any]], ...] = (
         ("no new log, compiled kernel", dict(out=None)),
         ("no new log, Python", dict(out=None, compiled=False)),
-    ):
-        r = asyncio.run(rerun(long, **kw))  # type: ignore[arg-type]
+    )
+    for label, kw in long_runs:
+        r = asyncio.run(rerun(long, **kw))
         out.append(
             f"re-run of a 60 s log, {label:<28} {r.realtime_factor:6.1f}x real time"
             f"  {r.wall_s / r.ticks * 1e6:6.1f} us/tick  engine {r.engine:<8} (target 50x)"
@@ -125,8 +127,8 @@ def bench_rerun_and_report(log: Path) -> list[str]:
         " print(f'{time.perf_counter() - t:.2f}')"
     )
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
-    took = p.stdout.strip() or p.stderr.strip().splitlines()[-1]
-    out.append(f"loading control.compiled in a new process  {took} s")
+    loaded = p.stdout.strip() or p.stderr.strip().splitlines()[-1]
+    out.append(f"loading control.compiled in a new process  {loaded} s")
     t = time.perf_counter()
     report([long], long.parent / "report")
     took = time.perf_counter() - t
