@@ -150,3 +150,53 @@ def test_import_without_numba_is_an_import_error(monkeypatch: pytest.MonkeyPatch
     monkeypatch.delitem(sys.modules, "control.compiled")
     with pytest.raises(ImportError, match="flowrig\\[fast\\]"):
         import control.compiled  # noqa: F401
+
+
+COMMANDS = [
+    (0.30, "gains", b'{"k_R": 250, "k_Omega": 30}'),
+    (0.55, "saturation", b'{"mode": "prioritized"}'),
+    (0.80, "flow_sensing", b'{"enabled": false}'),
+    (1.00, "nudge", b'{"roll_deg": 4, "pitch_deg": -2}'),
+    (1.20, "setpoint", b'{"axis_angle_deg": [0, 1, 0, 5]}'),
+    (1.40, "flow_sensing", b'{"enabled": true}'),
+    (1.50, "gains", b'{"k_I": 300}'),
+]
+
+
+@pytest.fixture(scope="module")
+def commanded(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A lockstep log with commands accepted mid-run (gains, saturation mode, flow sensing,
+    a nudge and a setpoint off level), each logged as an event and applied between ticks."""
+    # No scheduled setpoint here: a scheduled step is not a logged command, so a re-run
+    # rebuilds its R_d from the logged quaternion (rounding); commanded ones are exact.
+    spec = {k: v for k, v in ROUGH.items() if k != "setpoint"}
+    sc = scenario_from_dict({**spec, "duration_s": 1.8}, RigConfig())
+    log = tmp_path_factory.mktemp("commanded") / "commanded.mcap"
+    pending = list(COMMANDS)
+
+    def monitor(t_s: float, loop: object) -> None:
+        while pending and pending[0][0] <= t_s:
+            _t, name, payload = pending.pop(0)
+            assert loop.handle_command(name, payload, t_s).accepted  # type: ignore[attr-defined]
+
+    asyncio.run(
+        run_lockstep(sc.config, sc.duration_s, log, scenario=sc, monitor=monitor, monitor_every=40)
+    )
+    assert not pending
+    return log
+
+
+async def test_commands_applied_mid_run(commanded: Path, tmp_path: Path) -> None:
+    reasons = [m.data["reason"] for m in iter_messages(commanded, ["events"])]
+    for _t, name, _p in COMMANDS:
+        assert any(r.startswith(name) for r in reasons), name
+    ref = await rerun(commanded, tmp_path / "ref.mcap")
+    assert ref.engine == "python" and ref.identical  # the reference reproduces the log
+    expected = np.array(
+        [m.data["thrust_cmd_N"] for m in iter_messages(tmp_path / "ref.mcap", ["control"])]
+    )
+    got = compiled_commands(commanded, logged_config(commanded))
+    assert got is not None
+    assert np.array_equal(got[0], expected)
+    res = await rerun(commanded, None)
+    assert res.engine == "compiled" and res.identical and res.max_abs_thrust_diff_N == 0.0
