@@ -108,6 +108,41 @@ def _clip(x: float, lo: float, hi: float) -> float:
     return lo if x < lo else hi if x > hi else x  # control.allocation._clip
 
 
+@njit("UniTuple(f8, 4)(f8, f8, f8, f8, f8, f8)", cache=True)
+def saturated_thrust(
+    v1: float, v2: float, v3: float, T0: float, Tmax: float, mode: float
+) -> tuple[float, float, float, float]:
+    """The thrusts of :func:`control.allocation.saturate` for ``mode`` 1 (clip) or 2
+    (prioritized: ``allocation._prioritized``), called when a demand of Eq. 8 leaves
+    [0, T_max]; the compiled stand (sim/fast.py) and the re-run kernel share it."""
+    if mode == 1.0:
+        return (
+            _clip(T0 - 0.5 * v2 - 0.25 * v3, 0.0, Tmax),
+            _clip(T0 + 0.5 * v2 - 0.25 * v3, 0.0, Tmax),
+            _clip(T0 + 0.5 * v1 + 0.25 * v3, 0.0, Tmax),
+            _clip(T0 - 0.5 * v1 + 0.25 * v3, 0.0, Tmax),
+        )
+    b1, b2 = abs(v1), abs(v2)
+    T_margin = _pmin(T0, Tmax - T0)
+    s = 1.0
+    if b1 > Tmax:
+        s = _pmin(s, Tmax / b1)
+    if b2 > Tmax:
+        s = _pmin(s, Tmax / b2)
+    if b1 + b2 > 4.0 * T_margin:
+        s = _pmin(s, 4.0 * T_margin / (b1 + b2))
+    lower = _pmax(T0 - Tmax + 0.5 * s * b2, 0.5 * s * b1 - T0)
+    upper = _pmin(T0 - 0.5 * s * b2, Tmax - T0 - 0.5 * s * b1)
+    a = _clip(0.25 * v3, lower, upper) if lower <= upper else 0.5 * (lower + upper)
+    w1, w2, w3 = s * v1, s * v2, 4.0 * a
+    return (
+        _clip(T0 - 0.5 * w2 - 0.25 * w3, 0.0, Tmax),
+        _clip(T0 + 0.5 * w2 - 0.25 * w3, 0.0, Tmax),
+        _clip(T0 + 0.5 * w1 + 0.25 * w3, 0.0, Tmax),
+        _clip(T0 - 0.5 * w1 + 0.25 * w3, 0.0, Tmax),
+    )
+
+
 @njit("f8(f8, f8)", cache=True)
 def _hypot(a: float, b: float) -> float:
     """CPython 3.11's ``math.hypot(a, b)`` (Modules/mathmodule.c ``vector_norm``), except for
@@ -520,27 +555,7 @@ def rerun_ticks(
             or (t4 < 0.0 or t4 > Tmax)
         )
         if any_sat and sat != 0.0:
-            if sat == 1.0:
-                t1, t2 = _clip(t1, 0.0, Tmax), _clip(t2, 0.0, Tmax)
-                t3, t4 = _clip(t3, 0.0, Tmax), _clip(t4, 0.0, Tmax)
-            else:  # allocation._prioritized
-                b1, b2 = abs(v1), abs(v2)
-                T_margin = _pmin(T0, Tmax - T0)
-                s = 1.0
-                if b1 > Tmax:
-                    s = _pmin(s, Tmax / b1)
-                if b2 > Tmax:
-                    s = _pmin(s, Tmax / b2)
-                if b1 + b2 > 4.0 * T_margin:
-                    s = _pmin(s, 4.0 * T_margin / (b1 + b2))
-                lower = _pmax(T0 - Tmax + 0.5 * s * b2, 0.5 * s * b1 - T0)
-                upper = _pmin(T0 - 0.5 * s * b2, Tmax - T0 - 0.5 * s * b1)
-                aa = _clip(0.25 * v3, lower, upper) if lower <= upper else 0.5 * (lower + upper)
-                w1, w2, w3 = s * v1, s * v2, 4.0 * aa
-                t1 = _clip(T0 - 0.5 * w2 - 0.25 * w3, 0.0, Tmax)
-                t2 = _clip(T0 + 0.5 * w2 - 0.25 * w3, 0.0, Tmax)
-                t3 = _clip(T0 + 0.5 * w1 + 0.25 * w3, 0.0, Tmax)
-                t4 = _clip(T0 - 0.5 * w1 + 0.25 * w3, 0.0, Tmax)
+            t1, t2, t3, t4 = saturated_thrust(v1, v2, v3, T0, Tmax, sat)
         if kI > 0.0 and any_sat:
             eI1, eI2, eI3 = e_I[0], e_I[1], e_I[2]  # anti-windup
         md = mode[k]
@@ -609,4 +624,5 @@ __all__ = [
     "controller_vector",
     "feedforward_table",
     "rerun_ticks",
+    "saturated_thrust",
 ]

@@ -71,6 +71,8 @@ except ImportError as _err:  # pragma: no cover - exercised only without numba
         "(or pip install -e '.[fast]' in a checkout)"
     ) from _err
 
+from control.compiled import saturated_thrust  # noqa: E402  # numba kernels, so after numba
+
 
 class _Wind(Protocol):
     def velocity_W(self, t_s: float) -> tuple[float, float, float]: ...
@@ -356,11 +358,6 @@ def _rotors(
     )
 
 
-@njit("f8(f8, f8, f8)", cache=True)
-def _clip(v: float, lo: float, hi: float) -> float:
-    return lo if v < lo else hi if v > hi else v
-
-
 @njit("void(f8[::1], f8[::1], f8)", cache=True)
 def _control(x: FloatArray, k: FloatArray, dt: float) -> None:
     """control_step on the true state: thrust commands, flags, θ, Ψ and e_I into x."""
@@ -441,29 +438,8 @@ def _control(x: FloatArray, k: FloatArray, dt: float) -> None:
     mode = k[K_SAT]
     if mode == 0.0 or not any_sat:
         T1, T2, T3, T4 = dm1, dm2, dm3, dm4
-    elif mode == 1.0:
-        T1 = _clip(dm1, 0.0, Tmax)
-        T2 = _clip(dm2, 0.0, Tmax)
-        T3 = _clip(dm3, 0.0, Tmax)
-        T4 = _clip(dm4, 0.0, Tmax)
-    else:  # prioritized: control.allocation._prioritized
-        aa1, aa2 = abs(v1), abs(v2)
-        Tm = min(T0, Tmax - T0)
-        sc = 1.0
-        if aa1 > Tmax:
-            sc = min(sc, Tmax / aa1)
-        if aa2 > Tmax:
-            sc = min(sc, Tmax / aa2)
-        if aa1 + aa2 > 4.0 * Tm:
-            sc = min(sc, 4.0 * Tm / (aa1 + aa2))
-        lower = max(T0 - Tmax + 0.5 * sc * aa2, 0.5 * sc * aa1 - T0)
-        upper = min(T0 - 0.5 * sc * aa2, Tmax - T0 - 0.5 * sc * aa1)
-        aq = _clip(0.25 * v3, lower, upper) if lower <= upper else 0.5 * (lower + upper)
-        w1, w2, w3 = sc * v1, sc * v2, 4.0 * aq
-        T1 = _clip(T0 - 0.5 * w2 - 0.25 * w3, 0.0, Tmax)
-        T2 = _clip(T0 + 0.5 * w2 - 0.25 * w3, 0.0, Tmax)
-        T3 = _clip(T0 + 0.5 * w1 + 0.25 * w3, 0.0, Tmax)
-        T4 = _clip(T0 - 0.5 * w1 + 0.25 * w3, 0.0, Tmax)
+    else:  # clip or prioritized (control.allocation.saturate)
+        T1, T2, T3, T4 = saturated_thrust(v1, v2, v3, T0, Tmax, mode)
     if kI > 0.0 and any_sat:
         eI1, eI2, eI3 = eI1_old, eI2_old, eI3_old  # anti-windup
     x[X_EI] = eI1

@@ -10,6 +10,7 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
+from rough import ROUGH, VARIANTS, variant_config
 
 from control.aero import _interp
 from control.so3 import R_flat_from_quat, R_from_quat
@@ -18,19 +19,6 @@ from rig.dryrun import feedforward_for, run_lockstep
 from rig.logio import iter_messages
 from rig.replay import _TOPICS, _read_log, rerun
 from rig.scenario import scenario_from_dict
-
-ROUGH = {
-    "duration_s": 1.6,
-    "initial": {"axis_angle_deg": [1.0, 0.0, 0.0, 10.0]},
-    "wind": {"gust": [{"amplitude_m_s": 12.0, "duration_s": 0.6, "start_s": 0.2}]},
-    "setpoint": [{"t_s": 0.45, "axis_angle_deg": [0.0, 1.0, 0.0, 6.0]}],
-    "fault": [
-        {"t_s": 0.2, "device": "probe:fore", "kind": "drop", "value": 0.5, "duration_s": 0.4},
-        {"t_s": 0.5, "device": "esc:1", "kind": "drop", "value": 0.3, "duration_s": 0.3},
-        {"t_s": 0.9, "device": "probes", "kind": "silent", "duration_s": 0.3},
-        {"t_s": 1.3, "device": "stand", "kind": "kick", "value": 3.0},
-    ],
-}
 
 
 @pytest.fixture(scope="module")
@@ -53,29 +41,9 @@ def test_the_rough_log_has_what_it_should(rough: Path) -> None:
     assert len(q_d) >= 2  # the setpoint changed
 
 
-def _variant(tmp: Path, name: str, *edits: tuple[str, str]) -> Path:
-    text = (Path(__file__).parent.parent / "rig.toml").read_text()
-    for old, new in edits:
-        assert old in text
-        text = text.replace(old, new)
-    p = tmp / f"{name}.toml"
-    p.write_text(text)
-    return p
-
-
-VARIANTS: dict[str, tuple[tuple[str, str], ...]] = {
-    "logged": (),
-    "gains": (("k_R = 400.0", "k_R = 150.0"),),
-    "unsaturated": (('saturation = "clip"', 'saturation = "none"'),),
-    "prioritized": (('saturation = "clip"', 'saturation = "prioritized"'),),
-    "noflow": (("flow_sensing = true", "flow_sensing = false"),),
-    "integral": (("k_I = 0.0", "k_I = 800.0"),),
-}
-
-
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
 async def test_fast_path_equals_the_loop(rough: Path, tmp_path: Path, variant: str) -> None:
-    cfg = None if variant == "logged" else _variant(tmp_path, variant, *VARIANTS[variant])
+    cfg = None if variant == "logged" else variant_config(tmp_path, variant, *VARIANTS[variant])
     ref = await rerun(rough, tmp_path / "ref.mcap", config=cfg, fast=False)
     fast = await rerun(rough, tmp_path / "fast.mcap", config=cfg, fast=True)
     assert fast.ticks == ref.ticks > 1000

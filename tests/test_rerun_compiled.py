@@ -16,6 +16,9 @@ import pytest
 
 pytest.importorskip("numba")
 
+from rough import ROUGH, variant_config
+from rough import VARIANTS as BASE_VARIANTS
+
 from control import compiled as cc
 from control.aero import _interp
 from rig.config import RigConfig, load_config
@@ -24,26 +27,8 @@ from rig.logio import iter_messages
 from rig.replay import compiled_commands, logged_config, rerun
 from rig.scenario import scenario_from_dict
 
-ROUGH = {
-    "duration_s": 1.6,
-    "initial": {"axis_angle_deg": [1.0, 0.0, 0.0, 10.0]},
-    "wind": {"gust": [{"amplitude_m_s": 12.0, "duration_s": 0.6, "start_s": 0.2}]},
-    "setpoint": [{"t_s": 0.45, "axis_angle_deg": [0.0, 1.0, 0.0, 6.0]}],
-    "fault": [
-        {"t_s": 0.2, "device": "probe:fore", "kind": "drop", "value": 0.5, "duration_s": 0.4},
-        {"t_s": 0.5, "device": "esc:1", "kind": "drop", "value": 0.3, "duration_s": 0.3},
-        {"t_s": 0.9, "device": "probes", "kind": "silent", "duration_s": 0.3},
-        {"t_s": 1.3, "device": "stand", "kind": "kick", "value": 3.0},
-    ],
-}
-
-VARIANTS: dict[str, tuple[tuple[str, str], ...]] = {
-    "logged": (),
-    "gains": (("k_R = 400.0", "k_R = 150.0"),),
-    "unsaturated": (('saturation = "clip"', 'saturation = "none"'),),
-    "prioritized": (('saturation = "clip"', 'saturation = "prioritized"'),),
-    "noflow": (("flow_sensing = true", "flow_sensing = false"),),
-    "integral": (("k_I = 0.0", "k_I = 800.0"),),
+VARIANTS = {
+    **BASE_VARIANTS,
     "estimator": (
         ("innovation_gate_sigma = 5.0", "innovation_gate_sigma = 1.5"),
         ("gate_reopen_count = 10", "gate_reopen_count = 3"),
@@ -60,19 +45,9 @@ def rough(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return log
 
 
-def _variant(tmp: Path, name: str, *edits: tuple[str, str]) -> Path:
-    text = (Path(__file__).parent.parent / "rig.toml").read_text()
-    for old, new in edits:
-        assert old in text
-        text = text.replace(old, new)
-    p = tmp / f"{name}.toml"
-    p.write_text(text)
-    return p
-
-
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
 async def test_commands_equal_the_python_rerun(rough: Path, tmp_path: Path, variant: str) -> None:
-    config = None if variant == "logged" else _variant(tmp_path, variant, *VARIANTS[variant])
+    config = None if variant == "logged" else variant_config(tmp_path, variant, *VARIANTS[variant])
     # The reference: the Python re-run's new log holds every command it sent.
     ref = await rerun(rough, tmp_path / "ref.mcap", config=config)
     assert ref.engine == "python"
