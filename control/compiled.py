@@ -108,6 +108,57 @@ def _clip(x: float, lo: float, hi: float) -> float:
     return lo if x < lo else hi if x > hi else x  # control.allocation._clip
 
 
+@njit("UniTuple(f8, 6)(" + ", ".join(["f8"] * 29) + ")", cache=True)
+def eq14_split(
+    eR1: float,
+    eR2: float,
+    eR3: float,
+    eW1: float,
+    eW2: float,
+    eW3: float,
+    eI1: float,
+    eI2: float,
+    eI3: float,
+    p: float,
+    q: float,
+    r: float,
+    a1: float,
+    a2: float,
+    a3: float,
+    b1: float,
+    b2: float,
+    b3: float,
+    M1: float,
+    M2: float,
+    M3: float,
+    kR: float,
+    kW: float,
+    kI: float,
+    J1: float,
+    J2: float,
+    J3: float,
+    arm: float,
+    cm: float,
+) -> tuple[float, float, float, float, float, float]:
+    """(δ1, δ2, δ3, u1, u2, u3) of Eq. 14 in the order of operations of
+    :func:`control.geometric.control_step_flat`: errors e_R, e_Ω, ∫e_R, body rate Ω = (p, q,
+    r), a = RᵀR_dΩ_d, b = RᵀR_d dΩ_d/dt, feed-forward moment M, gains, inertia J, arm ℓ/2 and
+    c_m. Shared by the compiled stand (sim/fast.py) and the re-run kernel."""
+    u1 = J1 * (-kR * eR1 - kW * eW1 - kI * eI1) / arm
+    u2 = J2 * (-kR * eR2 - kW * eW2 - kI * eI2) / arm
+    u3 = J3 * (-kR * eR3 - kW * eW3 - kI * eI3) / cm
+    gx = (J3 - J2) * q * r
+    gy = (J1 - J3) * r * p
+    gz = (J2 - J1) * p * q
+    cx = q * a3 - r * a2
+    cy = r * a1 - p * a3
+    cz = p * a2 - q * a1
+    d1 = (gx - M1 + J1 * (-cx + b1)) / arm
+    d2 = (gy - M2 + J2 * (-cy + b2)) / arm
+    d3 = (gz - M3 + J3 * (-cz + b3)) / cm
+    return d1, d2, d3, u1, u2, u3
+
+
 @njit("UniTuple(f8, 4)(f8, f8, f8, f8, f8, f8)", cache=True)
 def saturated_thrust(
     v1: float, v2: float, v3: float, T0: float, Tmax: float, mode: float
@@ -531,18 +582,10 @@ def rerun_ticks(
             eI1 = _pmin(lim, _pmax(-lim, eI1 + eR1 * dt))
             eI2 = _pmin(lim, _pmax(-lim, eI2 + eR2 * dt))
             eI3 = _pmin(lim, _pmax(-lim, eI3 + eR3 * dt))
-        u1 = J1 * (-kR * eR1 - kW * eW1 - kI * eI1) / arm
-        u2 = J2 * (-kR * eR2 - kW * eW2 - kI * eI2) / arm
-        u3 = J3 * (-kR * eR3 - kW * eW3 - kI * eI3) / cm
-        gx = (J3 - J2) * q * r
-        gy = (J1 - J3) * r * p
-        gz = (J2 - J1) * p * q
-        cx = q * sa3 - r * sa2
-        cy = r * sa1 - p * sa3
-        cz = p * sa2 - q * sa1
-        d1 = (gx - Mx + J1 * (-cx + sb1)) / arm
-        d2 = (gy - My + J2 * (-cy + sb2)) / arm
-        d3 = (gz - Mz + J3 * (-cz + sb3)) / cm
+        d1, d2, d3, u1, u2, u3 = eq14_split(
+            eR1, eR2, eR3, eW1, eW2, eW3, eI1, eI2, eI3, p, q, r, sa1, sa2, sa3,
+            sb1, sb2, sb3, Mx, My, Mz, kR, kW, kI, J1, J2, J3, arm, cm,
+        )  # fmt: skip
         v1, v2, v3 = d1 + u1, d2 + u2, d3 + u3
         t1 = T0 - 0.5 * v2 - 0.25 * v3
         t2 = T0 + 0.5 * v2 - 0.25 * v3
@@ -622,6 +665,7 @@ def feedforward_table(feedforward: FlowFeedForward | None) -> FloatArray:
 __all__ = [
     "CompiledUnavailable",
     "controller_vector",
+    "eq14_split",
     "feedforward_table",
     "rerun_ticks",
     "saturated_thrust",

@@ -71,7 +71,7 @@ except ImportError as _err:  # pragma: no cover - exercised only without numba
         "(or pip install -e '.[fast]' in a checkout)"
     ) from _err
 
-from control.compiled import saturated_thrust  # noqa: E402  # numba kernels, so after numba
+from control.compiled import eq14_split, saturated_thrust  # noqa: E402  # numba kernels, so after numba
 
 
 class _Wind(Protocol):
@@ -405,22 +405,14 @@ def _control(x: FloatArray, k: FloatArray, dt: float) -> None:
         eI3 = min(lim, max(-lim, eI3 + eR3 * dt))
     J1, J2, J3 = k[K_CJ], k[K_CJ + 1], k[K_CJ + 2]
     arm, cm = k[K_CARM], k[K_CCM]
-    u1 = J1 * (-kR * eR1 - kW * eW1 - kI * eI1) / arm
-    u2 = J2 * (-kR * eR2 - kW * eW2 - kI * eI2) / arm
-    u3 = J3 * (-kR * eR3 - kW * eW3 - kI * eI3) / cm
-    gx = (J3 - J2) * q * r
-    gy = (J1 - J3) * r * p
-    gz = (J2 - J1) * p * q
-    cx = q * a3 - r * a2
-    cy = r * a1 - p * a3
-    cz = p * a2 - q * a1
     if k[K_FF] != 0.0:
         Mx, My, Mz = x[X_MAERO], x[X_MAERO + 1], x[X_MAERO + 2]
     else:
         Mx, My, Mz = 0.0, 0.0, 0.0
-    d1 = (gx - Mx + J1 * (-cx + b1)) / arm
-    d2 = (gy - My + J2 * (-cy + b2)) / arm
-    d3 = (gz - Mz + J3 * (-cz + b3)) / cm
+    d1, d2, d3, u1, u2, u3 = eq14_split(
+        eR1, eR2, eR3, eW1, eW2, eW3, eI1, eI2, eI3, p, q, r, a1, a2, a3,
+        b1, b2, b3, Mx, My, Mz, kR, kW, kI, J1, J2, J3, arm, cm,
+    )  # fmt: skip
     v1 = d1 + u1
     v2 = d2 + u2
     v3 = d3 + u3
