@@ -17,9 +17,11 @@ drives the Loop itself, the reference (tests/test_replay_fast.py compares the tw
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import math
 import operator
+import os
 import struct
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -237,6 +239,7 @@ _OP_DATA_END, _OP_FOOTER = 0x0F, 0x02
 _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
+_I64 = struct.Struct("<q")
 _ENTRY = struct.Struct("<QQ")
 _MSG_DATA = 9 + _MSG.size  # a message record's payload starts here
 
@@ -744,29 +747,43 @@ class _Topic:
 _BATCH_BYTES = 8 << 20
 
 
-def _read_columns(path: Path) -> dict[str, _Topic] | None:
-    """The re-run's topics of a log whose every chunk has trusted message indexes; None for
-    any other log (or an index that points outside its chunk)."""
-    import numpy as np
+_Plan = tuple[bytes, dict[int, str], list[tuple[int, int, list[tuple[int, int, int]], bool]]]
 
+
+def _column_plan(path: Path) -> _Plan | None:
+    """The log's plan (:func:`_plan`) if every chunk has trusted message indexes, else None."""
     try:
         plan = _plan(path)
     except _Unsupported:
         return None
+    if plan is None or not plan[2] or not all(trusted for _a, _b, _i, trusted in plan[2]):
+        return None
+    return plan
+
+
+def _read_columns(
+    path: Path, topics: tuple[str, ...] = _COLUMN_TOPICS, plan: _Plan | None = None
+) -> dict[str, _Topic] | None:
+    """``topics`` of a log whose every chunk has trusted message indexes (of ``plan``, read
+    from the file when not given); None for any other log (or an index that points outside
+    its chunk). A topic's ticks are positions among the "imu" messages: all -1 when "imu" is
+    not among ``topics``."""
+    import numpy as np
+
     if plan is None:
-        return None
+        plan = _column_plan(path)
+        if plan is None:
+            return None
     buf, channels, chunks = plan
-    if not chunks or not all(trusted for _a, _b, _i, trusted in chunks):
-        return None
-    want = {cid: t for cid, t in channels.items() if t in _COLUMN_TOPICS}
-    keys: dict[str, list[Any]] = {t: [] for t in _COLUMN_TOPICS}
-    stamps: dict[str, list[Any]] = {t: [] for t in _COLUMN_TOPICS}
-    recs: dict[str, list[Any]] = {t: [] for t in _COLUMN_TOPICS}
+    want = {cid: t for cid, t in channels.items() if t in topics}
+    keys: dict[str, list[Any]] = {t: [] for t in topics}
+    stamps: dict[str, list[Any]] = {t: [] for t in topics}
+    recs: dict[str, list[Any]] = {t: [] for t in topics}
     lengths = np.arange(1, 9)
     batch: list[bytes] = []
     batch_chunk: list[int] = []
     # per topic: (position in the batch, the chunk's message index entries for it)
-    batch_index: dict[str, list[tuple[int, bytes]]] = {t: [] for t in _COLUMN_TOPICS}
+    batch_index: dict[str, list[tuple[int, bytes]]] = {t: [] for t in topics}
 
     def decode_batch() -> bool:
         big = b"".join(batch)
@@ -829,7 +846,7 @@ def _read_columns(path: Path) -> dict[str, _Topic] | None:
     if batch and not decode_batch():
         return None
     out: dict[str, _Topic] = {}
-    for t in _COLUMN_TOPICS:
+    for t in topics:
         k = np.concatenate(keys[t]) if keys[t] else np.zeros(0, dtype=np.int64)
         ts = np.concatenate(stamps[t]) if stamps[t] else np.zeros(0, dtype=np.int64)
         r = recs[t]
@@ -838,25 +855,119 @@ def _read_columns(path: Path) -> dict[str, _Topic] | None:
             k, ts = k[o], ts[o]
             r = [r[i] for i in o.tolist()]
         out[t] = _Topic(k, ts, r)
-    imu_keys = out["imu"].tick
-    for t in _COLUMN_TOPICS:
+    imu_keys = out["imu"].tick if "imu" in out else np.zeros(0, dtype=np.int64)
+    for t in topics:
         out[t].tick = np.searchsorted(imu_keys, out[t].tick, side="right") - 1
     return out
+
+
+def _logged_commands(path: Path, plan: _Plan) -> Any:
+    """The logged commands (thrust_cmd_N of every control message in file order) as a
+    (messages, 4) float64 array; None if the log's control channel cannot be decoded so."""
+    import numpy as np
+
+    try:
+        cols = _read_columns(path, ("control",), plan)
+    except msgspec.ValidationError:
+        return None
+    if cols is None:
+        return None
+    recs = cols["control"].recs
+    if not recs:
+        return np.zeros((0, 4))
+    return np.array([r.thrust_cmd_N for r in recs], dtype=np.float64)
+
+
+class _CommandsChild:
+    """:func:`_logged_commands` in a forked process, so that the other core decodes the
+    control channel (about a third of the reading) while this one reads the rest and runs
+    the kernel. Anything unexpected (no fork, the child failing) means decoding them here."""
+
+    def __init__(self, path: Path, plan: _Plan) -> None:
+        self.path, self.plan = path, plan
+        self.pid: int | None = None
+        self.fd: int | None = None
+        if not hasattr(os, "fork"):
+            return
+        r, w = os.pipe()
+        try:
+            pid = os.fork()
+        except OSError:
+            os.close(r)
+            os.close(w)
+            return
+        if pid == 0:  # the child: decode, write (count, bytes), leave without cleanup
+            code = 1
+            try:
+                os.close(r)
+                arr = _logged_commands(path, plan)
+                head = _I64.pack(-1 if arr is None else len(arr))
+                data = memoryview(head + (b"" if arr is None else arr.tobytes()))
+                while data:
+                    data = data[os.write(w, data) :]
+                code = 0
+            finally:
+                os._exit(code)
+        os.close(w)
+        self.pid, self.fd = pid, r
+
+    def result(self) -> Any:
+        import numpy as np
+
+        if self.pid is None or self.fd is None:
+            return _logged_commands(self.path, self.plan)
+        parts = []
+        try:
+            while chunk := os.read(self.fd, 1 << 20):
+                parts.append(chunk)
+        finally:
+            self.close()
+        data = b"".join(parts)
+        if len(data) >= 8:
+            (n,) = _I64.unpack_from(data)
+            if n < 0:
+                return None
+            if len(data) == 8 + 32 * n:
+                return np.frombuffer(data, dtype=np.float64, offset=8).reshape(n, 4).copy()
+        return _logged_commands(self.path, self.plan)  # the child died: decode them here
+
+    def close(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+        if self.pid is not None:
+            pid, self.pid = self.pid, None
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(pid, 0)
 
 
 def compiled_commands(path: Path, cfg: RigConfig) -> tuple[Any, Any, float] | None:
     """(the re-run's commands, the logged commands, the tick period) from the compiled
     kernel, as float64 arrays of shape (ticks, 4); None where it does not apply."""
+    if len(cfg.probe) > 16:
+        return None  # the kernel tabulates the 2^n sets of live probes
+    plan = _column_plan(path)
+    if plan is None:
+        return None
+    child = _CommandsChild(path, plan)
+    try:
+        return _compiled_commands(path, cfg, plan, child)
+    finally:
+        child.close()
+
+
+def _compiled_commands(
+    path: Path, cfg: RigConfig, plan: _Plan, child: _CommandsChild
+) -> tuple[Any, Any, float] | None:
     import numpy as np
 
     from control import compiled as cc
     from control.geometric import _is_level_hold
 
     n_probes = len(cfg.probe)
-    if n_probes > 16:
-        return None  # the kernel tabulates the 2^n sets of live probes
+    topics = tuple(t for t in _COLUMN_TOPICS if t != "control")
     try:
-        cols = _read_columns(path)
+        cols = _read_columns(path, topics, plan)
     except msgspec.ValidationError:
         return None
     if cols is None or not cols["imu"].recs:
@@ -1050,9 +1161,8 @@ def compiled_commands(path: Path, cfg: RigConfig) -> tuple[Any, Any, float] | No
         )  # fmt: skip
         if bad >= 0:
             return None
-    ctl = cols["control"].recs
-    logged = np.array([r.thrust_cmd_N for r in ctl], dtype=np.float64) if ctl else np.zeros((0, 4))
-    if logged.ndim != 2 or logged.shape[1] != 4 or not np.isfinite(logged).all():
+    logged = child.result()
+    if logged is None or logged.ndim != 2 or logged.shape[1] != 4 or not np.isfinite(logged).all():
         return None
     return cmd, logged, loop.dt
 

@@ -175,3 +175,41 @@ async def test_commands_applied_mid_run(commanded: Path, tmp_path: Path) -> None
     assert np.array_equal(got[0], expected)
     res = await rerun(commanded, None)
     assert res.engine == "compiled" and res.identical and res.max_abs_thrust_diff_N == 0.0
+
+
+async def test_logged_commands_without_the_forked_decoder(
+    rough: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The control channel is decoded in a forked child; without fork, or when the child
+    dies, the parent decodes it itself and the result is the same."""
+    import os
+
+    import rig.replay as rp
+
+    want = await rerun(rough, None)
+
+    def no_fork() -> int:
+        raise OSError("no fork here")
+
+    monkeypatch.setattr(rp.os, "fork", no_fork)
+    a = await rerun(rough, None)
+    monkeypatch.undo()
+
+    parent = os.getpid()
+    real = rp._logged_commands
+
+    def dies_in_the_child(path: Path, plan: object) -> object:
+        if os.getpid() != parent:
+            raise RuntimeError("the child fails")
+        return real(path, plan)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(rp, "_logged_commands", dies_in_the_child)
+    b = await rerun(rough, None)
+    for r in (a, b):
+        assert r.engine == "compiled"
+        assert (r.ticks, r.identical, r.max_abs_thrust_diff_N, r.rms_thrust_diff_N) == (
+            want.ticks,
+            want.identical,
+            want.max_abs_thrust_diff_N,
+            want.rms_thrust_diff_N,
+        )
