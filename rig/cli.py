@@ -412,7 +412,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(f"replay: published {n} messages", file=sys.stderr)
         return EXIT_OK
     if args.no_log and args.out:
-        raise ConfigError("replay: --no-log and --out: choose one")
+        raise ConfigError(
+            "replay: --no-log and --out: choose one",
+            hint="--no-log writes no file; drop it to write the new log to --out",
+        )
     res = run_rerun(args.log, args.out, args.config, log_out=not args.no_log).as_dict()
     if args.json:
         print(json.dumps(res))
