@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import select
 import threading
 import tty
@@ -66,6 +67,7 @@ __all__ = [
     "SlcanMalformed",
     "SlcanPtyBridge",
     "format_slcan_frame",
+    "frame_message",
     "parse_slcan_line",
 ]
 
@@ -154,6 +156,56 @@ class SlcanMalformed:
 SlcanLine: TypeAlias = SlcanFrame | SlcanCommand | SlcanMalformed
 
 
+# A frame line as it comes off the wire: letter, identifier, dlc, hex digits (data and the
+# optional timestamp, told apart by their count), the CR. Matching lines are parsed here; every
+# other line, and a match the fast path cannot vouch for (a count or id out of range), goes to
+# the strict parser, which says what is wrong. Both give the same result for every line
+# (tests/test_slcan.py compares them on generated lines).
+_FRAME_LINE: Final = re.compile(
+    rb"([tTrR])([0-9A-Fa-f]{3}(?:[0-9A-Fa-f]{5})?)([0-8])([0-9A-Fa-f]*)\r?"
+)
+
+
+def _frame_fields(line: bytes) -> tuple[int, bool, bool, int, bytes, int | None] | None:
+    """(id, extended, remote, dlc, data, timestamp ms) of a well-formed frame line by the
+    fast path (:data:`_FRAME_LINE`); None for any other line."""
+    m = _FRAME_LINE.fullmatch(line)
+    if m is None:
+        return None
+    kind, ident, dlc_digit, digits = m.groups()
+    extended = kind in b"TR"
+    if len(ident) != (8 if extended else 3):
+        return None
+    can_id = int(ident, 16)
+    if can_id > (_EXT_ID_MAX if extended else _STD_ID_MAX):
+        return None
+    remote = kind in b"rR"
+    dlc = dlc_digit[0] - 0x30
+    n_hex = 0 if remote else 2 * dlc
+    n = len(digits)
+    if n != n_hex and n != n_hex + 4:
+        return None
+    data = bytes.fromhex(digits[:n_hex].decode("ascii"))
+    return can_id, extended, remote, dlc, data, int(digits[n_hex:], 16) if n > n_hex else None
+
+
+def frame_message(line: bytes, timestamp: float) -> can.Message | None:
+    """The ``can.Message`` (stamped ``timestamp``, s) of a well-formed frame line, or None for
+    any other line (then :func:`parse_slcan_line` says what it is). The host's receive path."""
+    f = _frame_fields(line)
+    if f is None:
+        return None
+    can_id, extended, remote, dlc, data, _ts = f
+    return can.Message(
+        timestamp=timestamp,
+        arbitration_id=can_id,
+        is_extended_id=extended,
+        is_remote_frame=remote,
+        dlc=dlc,
+        data=None if remote else data,
+    )
+
+
 def parse_slcan_line(line: bytes) -> SlcanLine:
     """Parse one line (with or without its trailing CR; LFs around it are ignored).
 
@@ -162,6 +214,14 @@ def parse_slcan_line(line: bytes) -> SlcanLine:
     dlc digit 0..8, exactly 2*dlc hex data digits (none for r/R), optionally followed by a
     4-digit hex timestamp and nothing else.
     """
+    f = _frame_fields(line)
+    if f is not None:
+        return SlcanFrame(*f)
+    return _parse_strict(line)
+
+
+def _parse_strict(line: bytes) -> SlcanLine:
+    """:func:`parse_slcan_line` the long way: every check, and the reason for a refusal."""
     original = bytes(line)
     raw = original[:-1] if original.endswith(CR) else original
     raw = raw.strip(b"\n")

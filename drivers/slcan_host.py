@@ -20,7 +20,7 @@ from typing import Any
 
 import can
 
-from drivers.slcan import SlcanFrame, format_slcan_frame, parse_slcan_line
+from drivers.slcan import SlcanFrame, format_slcan_frame, frame_message, parse_slcan_line
 
 _BITRATES = {
     10_000: "S0",
@@ -99,6 +99,10 @@ class FastSlcanBus(can.BusABC):
                 return
             line = bytes(self._buf[:i])
             del self._buf[: i + 1]
+            msg = frame_message(line, now)
+            if msg is not None:
+                self._frames.append(msg)
+                continue
             parsed = parse_slcan_line(line)
             if isinstance(parsed, SlcanFrame):
                 self._frames.append(parsed.to_message(now))

@@ -24,7 +24,9 @@ from drivers.slcan import (
     SlcanFrame,
     SlcanMalformed,
     SlcanPtyBridge,
+    _parse_strict,
     format_slcan_frame,
+    frame_message,
     parse_slcan_line,
 )
 
@@ -120,6 +122,29 @@ def test_garbage_never_raises(line: bytes) -> None:
         ts = parsed.timestamp_ms
         body = line[:-1] if line.endswith(CR) else line
         assert format_slcan_frame(parsed.to_message(), ts).upper() == body.strip(b"\n").upper() + CR
+
+
+frame_like = st.builds(
+    lambda kind, ident, dlc, digits, cr: kind + ident + dlc + digits + cr,
+    st.sampled_from([b"t", b"T", b"r", b"R", b"x"]),
+    st.text(alphabet="0123456789ABCDEFabcdefG", min_size=0, max_size=10).map(str.encode),
+    st.sampled_from([b"0", b"1", b"4", b"8", b"9", b""]),
+    st.text(alphabet="0123456789abcdefABCDEF_ ", max_size=24).map(str.encode),
+    st.sampled_from([b"", b"\r", b"\n", b"\r\n"]),
+)
+
+
+@settings(max_examples=3000, deadline=None)
+@given(line=st.one_of(frame_like, near_miss.map(str.encode), st.binary(max_size=30)))
+def test_fast_path_parses_as_the_strict_parser(line: bytes) -> None:
+    """parse_slcan_line's regular-expression path gives what the strict parser gives, and
+    the host's frame_message is the frame's to_message (or None where it is no frame)."""
+    fast, strict = parse_slcan_line(line), _parse_strict(line)
+    assert fast == strict
+    msg = frame_message(line, 1.5)
+    if msg is not None:
+        assert isinstance(strict, SlcanFrame)
+        assert same_frame(msg, strict.to_message(1.5)) and msg.timestamp == 1.5
 
 
 @pytest.mark.parametrize(
