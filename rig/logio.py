@@ -14,6 +14,7 @@ the two) and the fallback for anything this parser does not handle.
 from __future__ import annotations
 
 import json
+import os
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -163,11 +164,85 @@ def _iter(p: Path, topics: list[str] | None, *, seeking: bool) -> Iterator[Logge
             )
 
 
+_OP_METADATA, _OP_METADATA_INDEX, _OP_SUMMARY_OFFSET = 0x0C, 0x0D, 0x0E
+_FOOTER = struct.Struct("<BQQQI")  # opcode, length 20, summary start, summary offset start, crc
+_SUMMARY_OFFSET = struct.Struct("<BQQ")  # group opcode, group start, group length
+_U64PAIR = struct.Struct("<QQ")
+
+
 def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
-    """The metadata records of a (complete) log."""
-    with Path(path).open("rb") as fh:
+    """The metadata records of a (complete) log.
+
+    Located from the footer through the summary offsets and metadata indexes, a few small
+    reads whatever the log's length (mcap's reader loads every chunk index of the summary
+    first: about 5 s for an hour of log here); any log this does not cover goes through mcap.
+    """
+    p = Path(path)
+    try:
+        fast = _metadata_by_index(p)
+    except (OSError, struct.error, UnicodeDecodeError, ValueError):
+        fast = None
+    if fast is not None:
+        return fast
+    with p.open("rb") as fh:
         reader = make_reader(fh)
         return {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+
+
+def _metadata_by_index(path: Path) -> dict[str, dict[str, str]] | None:
+    with path.open("rb") as fh:
+        size = fh.seek(0, os.SEEK_END)
+        tail_len = _FOOTER.size + len(_MAGIC)
+        if size < len(_MAGIC) + tail_len:
+            return None
+        fh.seek(size - tail_len)
+        tail = fh.read(tail_len)
+        if tail[_FOOTER.size :] != _MAGIC:
+            return None
+        op, n, summary_start, offsets_start, _crc = _FOOTER.unpack_from(tail)
+        footer_at = size - tail_len
+        if op != _OP_FOOTER or n != 20 or not 0 < offsets_start <= footer_at:
+            return None
+        # The summary offset section names where the metadata index group starts.
+        fh.seek(offsets_start)
+        offsets = fh.read(footer_at - offsets_start)
+        group: tuple[int, int] | None = None
+        for rop, a, _b in _records(offsets, 0, len(offsets)):
+            if rop == _OP_SUMMARY_OFFSET:
+                gop, start, length = _SUMMARY_OFFSET.unpack_from(offsets, a)
+                if gop == _OP_METADATA_INDEX:
+                    group = (start, length)
+        if group is None or not summary_start <= group[0] <= group[0] + group[1] <= footer_at:
+            return None
+        fh.seek(group[0])
+        index = fh.read(group[1])
+        out: dict[str, dict[str, str]] = {}
+        for rop, a, _b in _records(index, 0, len(index)):
+            if rop != _OP_METADATA_INDEX:
+                continue
+            at, length = _U64PAIR.unpack_from(index, a)
+            if not 0 < at < at + length <= footer_at:
+                return None
+            fh.seek(at)
+            record = fh.read(length)
+            recs = list(_records(record, 0, len(record)))
+            if len(recs) != 1 or recs[0][0] != _OP_METADATA:
+                return None
+            name, off = _string(record, recs[0][1])
+            (map_len,) = struct.unpack_from("<I", record, off)
+            off += 4
+            end = off + map_len
+            if end > recs[0][2]:
+                return None
+            entries: dict[str, str] = {}
+            while off < end:
+                k, off = _string(record, off)
+                v, off = _string(record, off)
+                entries[k] = v
+            if off != end:
+                return None
+            out[name] = entries
+        return out
 
 
 def _until_truncation(it: Iterator[Any]) -> Iterator[Any]:
