@@ -617,13 +617,6 @@ class WindEstimator:
                 float(p.min_probes),
             ]
         )
-        pr = np.array(
-            [
-                [*self._d[i], *self._rxd[i], self._dind[i], self._k_default[i], self._offsets[i]]
-                for i in range(self._n)
-            ],
-            dtype=np.float64,
-        )
         inplane = np.array(
             [self._inplane_observable(mask) for mask in range(1 << self._n)], dtype=np.bool_
         )
@@ -631,12 +624,23 @@ class WindEstimator:
         es = np.array([*self._w, *self._P, 0.0 if t is None else t, 0.0 if t is None else 1.0])
         return (
             ep,
-            np.ascontiguousarray(pr),
+            self.compiled_probe_rows(),
             inplane,
             es,
             np.array(self._last_ok_t, dtype=np.float64),
             np.array(self._streak, dtype=np.int64),
             np.array(self._counts, dtype=np.int64),
+        )
+
+    def compiled_probe_rows(self) -> FloatArray:
+        """Per probe: direction, r × d, d · induced, 2/(ρC), zero offset (the part of
+        :meth:`compiled_arrays` that calibration changes)."""
+        return np.array(
+            [
+                [*self._d[i], *self._rxd[i], self._dind[i], self._k_default[i], self._offsets[i]]
+                for i in range(self._n)
+            ],
+            dtype=np.float64,
         )
 
     # --- the filter ---------------------------------------------------------------------------

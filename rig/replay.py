@@ -663,27 +663,54 @@ async def rerun(
     if n == 0:
         raise LogError(f"{path}: no ticks to re-run")
     same = new[:n] == logged_cmd[:n]
-    if same:
-        # Equal finite commands (the ESC check refused others): every difference is 0.0.
+    diffs = (
+        None
+        if same
+        else [max(abs(a - b) for a, b in zip(new[i], logged_cmd[i], strict=True)) for i in range(n)]
+    )
+    return _result(
+        diffs,
+        n,
+        same and len(new) == len(logged_cmd),
+        loop.dt,
+        wall0,
+        cfg,
+        str(out) if out is not None else None,
+        "python" if fast_tick is not None else "loop",
+    )
+
+
+def _result(
+    diffs: list[float] | None,
+    n: int,
+    identical: bool,
+    dt: float,
+    wall0: float,
+    cfg: RigConfig,
+    log: str | None,
+    engine: str,
+) -> RerunResult:
+    """The comparison of ``n`` ticks: ``diffs`` the largest |difference| of each tick's four
+    thrusts, None where the commands were equal (finite: the ESC check refused others, so
+    every difference is 0.0)."""
+    import time
+
+    if diffs is None:
         max_diff = rms_diff = 0.0
     else:
-        diffs = [
-            max(abs(a - b) for a, b in zip(new[i], logged_cmd[i], strict=True)) for i in range(n)
-        ]
         max_diff = max(diffs)
         rms_diff = math.sqrt(sum(x * x for x in diffs) / n)
     wall = time.perf_counter() - wall0
-    sim_s = n * loop.dt
     return RerunResult(
         ticks=n,
         max_abs_thrust_diff_N=max_diff,
         rms_thrust_diff_N=rms_diff,
-        identical=same and len(new) == len(logged_cmd),
-        log=str(out) if out is not None else None,
+        identical=identical,
+        log=log,
         config_source=cfg.source,
         wall_s=wall,
-        realtime_factor=sim_s / wall if wall > 0 else math.inf,
-        engine="python" if fast_tick is not None else "loop",
+        realtime_factor=n * dt / wall if wall > 0 else math.inf,
+        engine=engine,
     )
 
 
@@ -1083,7 +1110,7 @@ def _compiled_commands(
             gyro_bias=loop.gyro_bias,
             feedforward=loop.feedforward,
         )
-        return cp, estimator.compiled_arrays()[1]
+        return cp, estimator.compiled_probe_rows()
 
     # Per tick: the mode as a kernel code (Mode() refuses an unknown one, as the reference).
     codes = {Mode.ACTIVE.value: cc.MODE_ACTIVE, Mode.ARMED.value: cc.MODE_ARMED}
@@ -1169,8 +1196,6 @@ def _compiled_commands(
 
 def _compiled_rerun(path: Path, cfg: RigConfig, wall0: float) -> RerunResult | None:
     """The re-run's result from the compiled kernel, or None where it does not apply."""
-    import time
-
     import numpy as np
 
     try:
@@ -1187,25 +1212,8 @@ def _compiled_rerun(path: Path, cfg: RigConfig, wall0: float) -> RerunResult | N
     if n == 0:
         raise LogError(f"{path}: no ticks to re-run")
     same = bool((cmd[:n] == logged[:n]).all())
-    if same:
-        max_diff = rms_diff = 0.0
-    else:
-        diffs = np.abs(cmd[:n] - logged[:n]).max(axis=1).tolist()
-        max_diff = max(diffs)
-        rms_diff = math.sqrt(sum(x * x for x in diffs) / n)
-    wall = time.perf_counter() - wall0
-    sim_s = n * dt
-    return RerunResult(
-        ticks=n,
-        max_abs_thrust_diff_N=max_diff,
-        rms_thrust_diff_N=rms_diff,
-        identical=same and m == len(logged),
-        log=None,
-        config_source=cfg.source,
-        wall_s=wall,
-        realtime_factor=sim_s / wall if wall > 0 else math.inf,
-        engine="compiled",
-    )
+    diffs = None if same else np.abs(cmd[:n] - logged[:n]).max(axis=1).tolist()
+    return _result(diffs, n, same and m == len(logged), dt, wall0, cfg, None, "compiled")
 
 
 def _f(x: Any) -> float:
