@@ -33,6 +33,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
+# The reference's thresholds, as compile-time constants of the kernels.
+from control.aero import _MIN_INPLANE_SPEED
+from control.estimator import _MIN_ROTATION_SQ
+from control.so3 import _EPS
+
 if TYPE_CHECKING:  # pragma: no cover
     from control.aero import FlowFeedForward
 
@@ -79,17 +84,11 @@ CP_SIZE = 20
 SATURATION_CODES = {"none": 0, "clip": 1, "prioritized": 2}
 # Layout of the estimator's parameters ``ep`` and of a probe's row of ``pr``.
 EP_Q2, EP_R2, EP_GATE2, EP_S2MAX, EP_MAX_AGE, EP_MAX_V, EP_REOPEN, EP_MIN_PROBES = range(8)
-EP_SIZE = 8
 PR_D, PR_RXD, PR_DIND, PR_K, PR_OFFSET = 0, 3, 6, 7, 8
-PR_SIZE = 9
 # The estimator's state ``es``: wind (3), covariance upper triangle (6), filter time, has time.
-ES_SIZE = 11
 # Supervisor mode of a tick: anything else, ARMED, ACTIVE.
 MODE_OTHER, MODE_ARMED, MODE_ACTIVE = 0, 1, 2
 
-_MIN_ROTATION_SQ = 1e-20  # control.estimator._MIN_ROTATION_SQ
-_MIN_INPLANE_SPEED = 1e-6  # control.aero._MIN_INPLANE_SPEED
-_EPS = 1e-12  # control.so3._EPS
 _T27 = 134217729.0  # 2**27 + 1, Veltkamp's splitter
 
 
