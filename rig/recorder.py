@@ -24,10 +24,13 @@ import json
 import struct
 import tempfile
 import zlib
+from collections.abc import Sequence
+from itertools import repeat, starmap
 from pathlib import Path
 from typing import IO, Any
 
 import msgspec
+import numpy as np
 import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
@@ -35,13 +38,10 @@ from mcap.records import (
     Attachment,
     AttachmentIndex,
     Channel,
-    Chunk,
-    ChunkIndex,
     DataEnd,
     Footer,
     Header,
     McapRecord,
-    MessageIndex,
     Metadata,
     MetadataIndex,
     Schema,
@@ -51,6 +51,12 @@ from mcap.records import (
 
 from rig import messages
 from rig.messages import StateMsg
+
+# zstd level 1, not the library's default 3: on flowrig's 64 KiB chunks of JSON it compresses
+# 1.5-1.9x faster to the same size (measured on a dry run's log: 31.24 MB at level 1 against
+# 31.26 MB at 3, 0.33 s against 0.54 s for its 146 MB), and the I/O process shares the cores
+# with the control loop.
+ZSTD_LEVEL = 1
 
 TF_TOPIC = "/tf"
 TF_SCHEMA_NAME = "foxglove.FrameTransform"
@@ -93,19 +99,64 @@ FRAME_TRANSFORM_SCHEMA: dict[str, Any] = {
 _TF_ENCODER = msgspec.json.Encoder()
 
 
+# The FrameTransform as msgspec structs (fields in the schema's order): built and encoded in C,
+# one at a time or a whole log's at once (frame_transforms_json).
+class _TfTime(msgspec.Struct, gc=False):
+    sec: int
+    nsec: int
+
+
+class _TfVector(msgspec.Struct, gc=False):
+    x: float
+    y: float
+    z: float
+
+
+class _TfQuaternion(msgspec.Struct, gc=False):
+    x: Any
+    y: Any
+    z: Any
+    w: Any
+
+
+class _Tf(msgspec.Struct, gc=False):
+    timestamp: _TfTime
+    parent_frame_id: str
+    child_frame_id: str
+    translation: _TfVector
+    rotation: _TfQuaternion
+
+
+_TF_ORIGIN = _TfVector(0.0, 0.0, 0.0)
+
+
 def frame_transform_json(state: StateMsg, log_time_ns: int) -> bytes:
     """The ``foxglove.FrameTransform`` of one state sample, JSON-encoded."""
     sec, nsec = divmod(log_time_ns, 1_000_000_000)
-    x, y, z, w = state.quaternion_xyzw
     return _TF_ENCODER.encode(
-        {
-            "timestamp": {"sec": sec, "nsec": nsec},
-            "parent_frame_id": TF_PARENT_FRAME,
-            "child_frame_id": TF_CHILD_FRAME,
-            "translation": {"x": 0.0, "y": 0.0, "z": 0.0},
-            "rotation": {"x": x, "y": y, "z": z, "w": w},
-        }
+        _Tf(
+            _TfTime(sec, nsec),
+            TF_PARENT_FRAME,
+            TF_CHILD_FRAME,
+            _TF_ORIGIN,
+            _TfQuaternion(*state.quaternion_xyzw),
+        )
     )
+
+
+def frame_transforms_json(quaternions: list[Any], log_times_ns: list[int]) -> list[bytes]:
+    """:func:`frame_transform_json` of many states: their quaternions (x, y, z, w) and times."""
+    n = len(quaternions)
+    stamps = map(_TfTime, *zip(*map(divmod, log_times_ns, repeat(1_000_000_000, n)), strict=True))
+    tfs = map(
+        _Tf,
+        stamps,
+        repeat(TF_PARENT_FRAME, n),
+        repeat(TF_CHILD_FRAME, n),
+        repeat(_TF_ORIGIN, n),
+        starmap(_TfQuaternion, quaternions),
+    )
+    return list(map(_TF_ENCODER.encode, tfs))
 
 
 class _ChunkDurableFile(io.BufferedWriter):
@@ -120,6 +171,69 @@ class _ChunkDurableFile(io.BufferedWriter):
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish time
+_HEAD_DTYPE = np.dtype(
+    [
+        ("op", "u1"),
+        ("length", "<u8"),
+        ("channel", "<u2"),
+        ("sequence", "<u4"),
+        ("log_time", "<u8"),
+        ("publish_time", "<u8"),
+    ]
+)  # the same, packed (31 bytes)
+_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, length, channel, byte length of the entries
+
+
+_CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, length, start, end, uncompressed size, crc
+_ZSTD = b"zstd"
+
+
+def _chunk_record(t0: int, t1: int, size: int, crc: int, packed: bytes) -> bytes:
+    """A Chunk record (zstd): mcap's Chunk, packed here (the same bytes, see the tests)."""
+    body = 8 + 8 + 8 + 4 + 4 + len(_ZSTD) + 8 + len(packed)
+    return b"".join(
+        (
+            _CHUNK_HEAD.pack(Opcode.CHUNK, body, t0, t1, size, crc),
+            struct.pack("<I", len(_ZSTD)),
+            _ZSTD,
+            struct.pack("<Q", len(packed)),
+            packed,
+        )
+    )
+
+
+def _chunk_index_record(
+    t0: int,
+    t1: int,
+    start: int,
+    length: int,
+    offsets: list[tuple[int, int]],
+    index_length: int,
+    compressed: int,
+    uncompressed: int,
+) -> bytes:
+    """A ChunkIndex record (zstd): mcap's ChunkIndex, packed here."""
+    entries = b"".join(struct.pack("<HQ", c, o) for c, o in offsets)
+    body = b"".join(
+        (
+            struct.pack("<QQQQI", t0, t1, start, length, len(entries)),
+            entries,
+            struct.pack("<QI", index_length, len(_ZSTD)),
+            _ZSTD,
+            struct.pack("<QQ", compressed, uncompressed),
+        )
+    )
+    return struct.pack("<BQ", Opcode.CHUNK_INDEX, len(body)) + body
+
+
+_COMPRESS_BATCH = 128  # chunks compressed together by add_messages
+
+
+def _message_index(channel_id: int, entries: bytes) -> bytes:
+    """A MessageIndex record: ``entries`` the packed (log time, offset) pairs, u64 each."""
+    return (
+        _INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + len(entries), channel_id, len(entries)) + entries
+    )
 
 
 def _record(rec: McapRecord) -> bytes:
@@ -141,8 +255,9 @@ class McapWriter:
     ) -> None:
         self._fh = fh
         self._pos = 0
+        self._held: list[bytes] | None = None
         self._chunk_size = chunk_size
-        self._zstd = zstandard.ZstdCompressor()
+        self._zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
         self._chunk = bytearray()
@@ -162,10 +277,22 @@ class McapWriter:
         self._write(MCAP_MAGIC + _record(Header(profile=profile, library=library)))
 
     def _write(self, data: bytes) -> int:
+        if self._held is not None:
+            self._held.append(data)
+            return -1
         offset = self._pos
         self._fh.write(data)
         self._pos += len(data)
         return offset
+
+    def hold(self) -> None:
+        """Keep what is written from now on (schemas and channels) for :meth:`release`."""
+        self._held = []
+
+    def release(self) -> bytes:
+        """What was written since :meth:`hold`, not yet in the file: for add_messages."""
+        held, self._held = self._held or [], None
+        return b"".join(held)
 
     def register_schema(self, name: str, encoding: str, data: bytes) -> int:
         schema = Schema(id=len(self._schemas) + 1, data=data, encoding=encoding, name=name)
@@ -242,49 +369,202 @@ class McapWriter:
     def _finish_chunk(self) -> None:
         if not self._chunk:
             return
-        raw = bytes(self._chunk)
-        packed = self._zstd.compress(raw)
-        chunk = _record(
-            Chunk(
-                compression="zstd",
-                data=packed,
-                message_start_time=self._t0,
-                message_end_time=self._t1,
-                uncompressed_crc=zlib.crc32(raw),
-                uncompressed_size=len(raw),
-            )
+        index = b"".join(
+            _message_index(cid, np.array(entries, dtype=np.uint64).reshape(-1).tobytes())
+            for cid, entries in self._index.items()
         )
+        counts = [(cid, len(entries)) for cid, entries in self._index.items()]
+        self._write_chunk(bytes(self._chunk), None, index, counts, self._t0, self._t1)
+        self._chunk = bytearray()
+        self._index = {}
+
+    def _write_chunk(
+        self,
+        raw: bytes | memoryview,
+        packed: bytes | None,
+        index: bytes,
+        counts: list[tuple[int, int]],
+        t0: int,
+        t1: int,
+    ) -> None:
+        """Write one chunk (``raw``, compressed unless ``packed`` is given) and its message
+        indexes (``index``: the records, in ``counts``' channel order) in one write."""
+        if packed is None:
+            packed = self._zstd.compress(raw)
+        n_raw = len(raw)
+        chunk = _chunk_record(t0, t1, n_raw, zlib.crc32(raw), packed)
         start = self._pos
-        parts = [chunk]
-        offsets: dict[int, int] = {}
+        offsets: list[tuple[int, int]] = []
         offset = start + len(chunk)
-        for cid, entries in self._index.items():
-            rec = _record(MessageIndex(channel_id=cid, records=entries))
-            offsets[cid] = offset
-            offset += len(rec)
-            parts.append(rec)
-            self._counts[cid] += len(entries)
-        self._write(b"".join(parts))  # the chunk and its indexes reach the file together
-        rec = _record(
-            ChunkIndex(
-                chunk_length=len(chunk),
-                chunk_start_offset=start,
-                compression="zstd",
-                compressed_size=len(packed),
-                message_end_time=self._t1,
-                message_index_length=offset - start - len(chunk),
-                message_index_offsets=offsets,
-                message_start_time=self._t0,
-                uncompressed_size=len(raw),
-            )
+        for cid, n in counts:
+            offsets.append((cid, offset))
+            offset += 15 + 16 * n  # a message index record
+            self._counts[cid] += n
+        self._write(chunk + index)  # the chunk and its indexes reach the file together
+        rec = _chunk_index_record(
+            t0, t1, start, len(chunk), offsets, len(index), len(packed), n_raw
         )
         self._chunk_index_spool.write(rec)
         self._chunk_index_bytes += len(rec)
         self._chunk_count += 1
-        self._first_ns = self._t0 if self._first_ns is None else min(self._first_ns, self._t0)
-        self._last_ns = max(self._last_ns, self._t1)
-        self._chunk = bytearray()
-        self._index = {}
+        self._first_ns = t0 if self._first_ns is None else min(self._first_ns, t0)
+        self._last_ns = max(self._last_ns, t1)
+
+    def add_messages(
+        self,
+        channel_ids: Any,
+        sequences: Any,
+        log_times: Any,
+        datas: Sequence[bytes],
+        records_before: Sequence[tuple[int, bytes]] = (),
+        *,
+        threads: int = 0,
+    ) -> None:
+        """:meth:`add_message` of many messages (publish time = log time), array-wise: the same
+        file, record for record. ``records_before``: (position, records) written to the file
+        when the message at that position is added (a schema and channel registered there),
+        in position order. ``threads``: compress the finished chunks on this many threads
+        (0: one per core)."""
+        n = len(datas)
+        if n == 0:
+            for _pos, rec in records_before:
+                self._write(rec)
+            return
+        ch = np.asarray(channel_ids, dtype=np.int64)
+        lt = np.asarray(log_times, dtype=np.int64)
+        size = _MESSAGE_HEAD.size
+        sizes = np.fromiter(map(len, datas), dtype=np.int64, count=n) + size
+        ends = np.cumsum(sizes)
+        starts = ends - sizes
+        heads = np.empty(n, dtype=_HEAD_DTYPE)
+        heads["op"] = Opcode.MESSAGE
+        heads["length"] = sizes - 9
+        heads["channel"] = ch
+        heads["sequence"] = np.asarray(sequences, dtype=np.uint32)
+        heads["log_time"] = lt
+        heads["publish_time"] = lt
+        hb = memoryview(heads.tobytes())
+        del heads
+
+        def records(a: int, b: int) -> bytes:
+            """Messages a to b - 1 as records (a chunk's share: joined one chunk at a time,
+            the allocator reuses the memory, 4x faster than one stream of the whole log)."""
+            parts: list[Any] = [b""] * (2 * (b - a))
+            parts[0::2] = [hb[i : i + size] for i in range(a * size, b * size, size)]
+            parts[1::2] = datas[a:b]
+            return b"".join(parts)
+
+        # Where the chunks end: after the message that brings the open chunk to chunk_size.
+        head = len(self._chunk)
+        bounds = [0]
+        fill = head
+        base = 0
+        while True:
+            i = int(np.searchsorted(ends, base + self._chunk_size - fill, side="left"))
+            if i >= n:
+                break
+            bounds.append(i + 1)
+            base = int(ends[i])
+            fill = 0
+        n_done = len(bounds) - 1  # chunks finished here; the messages after stay open
+        bounds.append(n)
+        b_arr = np.array(bounds, dtype=np.int64)
+        chunk_of = np.repeat(np.arange(len(bounds) - 1), np.diff(b_arr))
+        offset = starts - np.append(starts, ends[-1])[b_arr[:-1]][chunk_of]
+        offset[chunk_of == 0] += head
+        # The message index entries: each chunk's, by channel in order of first appearance
+        # (the open chunk's channels first, as it has them), then in message order.
+        old = self._index
+        if old:
+            o_ch = np.concatenate([np.full(len(v), c, dtype=np.int64) for c, v in old.items()])
+            o_e = np.array([e for v in old.values() for e in v], dtype=np.int64).reshape(-1, 2)
+            g_ch = np.concatenate((o_ch, ch))
+            g_chunk = np.concatenate((np.zeros(len(o_ch), dtype=np.int64), chunk_of))
+            g_t = np.concatenate((o_e[:, 0], lt))
+            g_off = np.concatenate((o_e[:, 1], offset))
+        else:
+            g_ch, g_chunk, g_t, g_off = ch, chunk_of, lt, offset
+        key = g_chunk * 65536 + g_ch
+        _u, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+        order = np.argsort(first[inverse], kind="stable")
+        pairs = np.empty((len(order), 2), dtype=np.uint64)
+        pairs[:, 0] = g_t[order]
+        pairs[:, 1] = g_off[order]
+        blob = pairs.tobytes()
+        gkey = key[order]
+        gstart = np.flatnonzero(np.r_[True, gkey[1:] != gkey[:-1]])
+        gend = np.r_[gstart[1:], len(order)]
+        index_parts: list[list[bytes]] = [[] for _ in range(len(bounds) - 1)]
+        counts: list[list[tuple[int, int]]] = [[] for _ in range(len(bounds) - 1)]
+        for k, c, a, b in zip(
+            (gkey[gstart] >> 16).tolist(),
+            (gkey[gstart] & 0xFFFF).tolist(),
+            gstart.tolist(),
+            gend.tolist(),
+            strict=True,
+        ):
+            if k < n_done:
+                index_parts[k].append(_message_index(c, blob[16 * a : 16 * b]))
+                counts[k].append((c, b - a))
+        seg_start = b_arr[:-1]
+        filled = np.diff(b_arr) > 0  # the open rest may be empty
+        t_lo = np.zeros(len(seg_start), dtype=np.int64)
+        t_hi = np.zeros(len(seg_start), dtype=np.int64)
+        t_lo[filled] = np.minimum.reduceat(lt, seg_start[filled])
+        t_hi[filled] = np.maximum.reduceat(lt, seg_start[filled])
+        pending = list(records_before)
+        p = 0
+        raws: dict[int, bytes] = {}
+        packed: dict[int, bytes] = {}
+        for k in range(len(bounds) - 1):
+            a, b = bounds[k], bounds[k + 1]
+            if k < n_done and k not in raws:
+                # The next few finished chunks: what was open, then their messages;
+                # compressed on every core at once (zstandard releases the GIL; the bytes
+                # are compress()'s).
+                batch = range(k, min(k + _COMPRESS_BATCH, n_done))
+                for kk in batch:
+                    raw = records(bounds[kk], bounds[kk + 1])
+                    raws[kk] = bytes(self._chunk) + raw if kk == 0 and head else raw
+                if len(batch) > 1:
+                    res = self._zstd.multi_compress_to_buffer(
+                        [raws[kk] for kk in batch],
+                        threads=threads or -1,
+                    )
+                    packed.update((kk, res[i].tobytes()) for i, kk in enumerate(batch))
+                else:
+                    packed[k] = self._zstd.compress(raws[k])
+            while p < len(pending) and pending[p][0] < b:
+                self._write(pending[p][1])
+                p += 1
+            if a == b:
+                continue
+            t_a, t_b = int(t_lo[k]), int(t_hi[k])
+            if k == 0 and head:
+                t_a, t_b = min(t_a, self._t0), max(t_b, self._t1)
+            if k < n_done:
+                self._write_chunk(
+                    raws.pop(k), packed.pop(k), b"".join(index_parts[k]), counts[k], t_a, t_b
+                )
+                self._chunk = bytearray()
+                self._index = {}
+                continue
+            # the rest stays open, as add_message leaves it
+            self._t0, self._t1 = t_a, t_b
+            self._chunk += records(a, b)
+            index = self._index = {}
+            last = len(bounds) - 2
+            for c, a2, b2 in zip(
+                (gkey[gstart] & 0xFFFF).tolist(),
+                gstart.tolist(),
+                gend.tolist(),
+                strict=True,
+            ):
+                if int(gkey[a2]) >> 16 == last:
+                    index[c] = list(map(tuple, pairs[a2:b2].astype(np.int64).tolist()))
+        while p < len(pending):
+            self._write(pending[p][1])
+            p += 1
 
     def discard_spool(self) -> None:
         """Close the chunk-index spool file (after finish(), or when giving up on the log)."""
@@ -420,6 +700,54 @@ class Recorder:
     ) -> None:
         """Append a message already encoded by :func:`rig.messages.encode` (no ``/tf``)."""
         self._add(self._channel(topic, cls), topic, data, log_time_ns, publish_time_ns)
+
+    def write_batch(
+        self,
+        kinds: Sequence[tuple[str, type[Any] | None]],
+        kind_of: Any,
+        datas: Sequence[bytes],
+        log_times_ns: Any,
+    ) -> None:
+        """Append many encoded messages at once, as :meth:`write_encoded` (and
+        :meth:`write_transform`) of each in turn would: the same file. Message i is of
+        ``kinds[kind_of[i]]``, a (topic, message class) pair, the class None for ``/tf``."""
+        n = len(datas)
+        kind_of = np.asarray(kind_of, dtype=np.int64)
+        if n == 0:
+            return
+        if kind_of.shape != (n,) or len(log_times_ns) != n:
+            raise ValueError("write_batch: one kind and one log time per message")
+        channel_ids = np.zeros(n, dtype=np.uint16)
+        sequences = np.zeros(n, dtype=np.uint32)
+        firsts: list[tuple[int, int]] = []  # (first position, kind) of unregistered topics
+        for k, (topic, _cls) in enumerate(kinds):
+            where = np.flatnonzero(kind_of == k)
+            if where.size == 0:
+                continue
+            if topic not in self._channels:
+                firsts.append((int(where[0]), k))
+            seq0 = self._seq.get(topic, 0)
+            sequences[where] = (seq0 + np.arange(1, where.size + 1)) & 0xFFFFFFFF
+        records: list[tuple[int, bytes]] = []
+        for pos, k in sorted(firsts):
+            topic, cls = kinds[k]
+            # registered now, its records written in their place among the chunks
+            self._writer.hold()
+            try:
+                if cls is None:
+                    self._register(TF_TOPIC, TF_SCHEMA_NAME, TF_SCHEMA_NAME, FRAME_TRANSFORM_SCHEMA)
+                else:
+                    self._channel(topic, cls)
+            finally:
+                records.append((pos, self._writer.release()))
+        for k, (topic, _cls) in enumerate(kinds):
+            where = kind_of == k
+            count = int(where.sum())
+            if count:
+                channel_ids[where] = self._channels[topic]
+                self._seq[topic] += count
+                self.counts[topic] += count
+        self._writer.add_messages(channel_ids, sequences, log_times_ns, datas, records)
 
     def write_transform(self, data: bytes, log_time_ns: int) -> None:
         """Append an encoded ``foxglove.FrameTransform`` (see :func:`frame_transform_json`)."""

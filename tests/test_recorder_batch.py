@@ -1,0 +1,180 @@
+"""Recorder.write_batch (McapWriter.add_messages) writes the file that message-by-message
+writing gives, byte for byte: chunk boundaries, message indexes, channel records in their
+place, statistics and summary."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from mcap.reader import make_reader
+from mcap.records import Chunk, ChunkIndex, MessageIndex
+
+from rig.messages import ControlMsg, EventMsg, ImuMsg, StateMsg
+from rig.recorder import (
+    McapWriter,
+    Recorder,
+    _chunk_index_record,
+    _chunk_record,
+    _message_index,
+    _record,
+    frame_transform_json,
+    frame_transforms_json,
+)
+
+KINDS: list[tuple[str, Any]] = [
+    ("imu", ImuMsg),
+    ("state", StateMsg),
+    ("/tf", None),
+    ("control", ControlMsg),
+    ("events", EventMsg),
+]
+
+
+def _write_one(rec: Recorder, kind: int, data: bytes, t: int) -> None:
+    topic, cls = KINDS[kind]
+    if cls is None:
+        rec.write_transform(data, t)
+    else:
+        rec.write_encoded(topic, cls, data, t)
+
+
+def _messages(draw: Any) -> list[tuple[int, bytes, int]]:
+    n = draw(st.integers(0, 120))
+    out = []
+    t = 0
+    for _ in range(n):
+        kind = draw(st.integers(0, len(KINDS) - 1))
+        size = draw(st.integers(0, 400))
+        t += draw(st.integers(-5, 1000))  # log times need not be monotonic
+        out.append((kind, bytes([65 + kind]) * size, max(t, 0)))
+    return out
+
+
+@st.composite
+def _case(draw: Any) -> tuple[int, list[tuple[int, bytes, int]], list[int], list[bool]]:
+    msgs = _messages(draw)
+    chunk = draw(st.integers(1, 3000))
+    cuts = sorted(draw(st.lists(st.integers(0, len(msgs)), max_size=4)))
+    singles = [draw(st.booleans()) for _ in range(len(cuts) + 1)]
+    return chunk, msgs, cuts, singles
+
+
+@settings(max_examples=120, deadline=None)
+@given(_case())
+def test_batches_write_the_same_file(tmp_path_factory: Any, case: Any) -> None:
+    chunk, msgs, cuts, singles = case
+    d = tmp_path_factory.mktemp("batch")
+    meta = {"flowrig": {"mode": "test"}}
+    a = Recorder(d / "a.mcap", chunk_size=chunk, metadata=meta)
+    for kind, data, t in msgs:
+        _write_one(a, kind, data, t)
+    a.close()
+    b = Recorder(d / "b.mcap", chunk_size=chunk, metadata=meta)
+    bounds = [0, *cuts, len(msgs)]
+    for i in range(len(bounds) - 1):
+        part = msgs[bounds[i] : bounds[i + 1]]
+        if singles[i] and part:  # some of it one at a time, the rest as a batch
+            _write_one(b, *part[0])
+            part = part[1:]
+        b.write_batch(
+            KINDS,
+            np.array([k for k, _d, _t in part], dtype=np.int64),
+            [x for _k, x, _t in part],
+            np.array([t for _k, _d, t in part], dtype=np.int64),
+        )
+    b.close()
+    assert (d / "b.mcap").read_bytes() == (d / "a.mcap").read_bytes()
+    assert a.counts == b.counts
+
+
+def test_the_file_reads_back(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path / "x.mcap", chunk_size=512)
+    datas = [b'{"i":%d}' % i for i in range(1000)]
+    rec.write_batch(KINDS, np.arange(1000) % 2, datas, np.arange(1000, dtype=np.int64) * 1000)
+    rec.close()
+    with (tmp_path / "x.mcap").open("rb") as fh:
+        got = [
+            (c.topic, m.sequence, m.log_time, m.data)
+            for _s, c, m in make_reader(fh).iter_messages()
+        ]
+    want = [(KINDS[i % 2][0], i // 2 + 1, i * 1000, datas[i]) for i in range(1000)]
+    assert got == want
+
+
+def test_packed_records_are_mcaps() -> None:
+    entries = [(5, 0), (7, 31), (2**40, 99)]
+    blob = np.array(entries, dtype=np.uint64).reshape(-1).tobytes()
+    assert _message_index(3, blob) == _record(MessageIndex(channel_id=3, records=entries))
+    packed = b"\x28\xb5\x2f\xfd" + bytes(range(40))
+    assert _chunk_record(11, 2**50, 1234, 0xDEADBEEF, packed) == _record(
+        Chunk(
+            compression="zstd",
+            data=packed,
+            message_start_time=11,
+            message_end_time=2**50,
+            uncompressed_crc=0xDEADBEEF,
+            uncompressed_size=1234,
+        )
+    )
+    offsets = [(1, 100), (7, 2**33), (65535, 5)]
+    assert _chunk_index_record(3, 9, 77, 500, offsets, 123, 456, 789) == _record(
+        ChunkIndex(
+            chunk_length=500,
+            chunk_start_offset=77,
+            compression="zstd",
+            compressed_size=456,
+            message_end_time=9,
+            message_index_length=123,
+            message_index_offsets=dict(offsets),
+            message_start_time=3,
+            uncompressed_size=789,
+        )
+    )
+
+
+def test_frame_transforms_batch_matches_one_by_one() -> None:
+    states = [
+        StateMsg(
+            0.0,
+            1,
+            (0.1, -0.0, 0.5, 0.8),
+            (0.0,) * 3,
+            (0.0, 0.0, 0.0, 1.0),
+            (0.0,) * 3,
+            (0.0,) * 3,
+            0.0,
+            0.0,
+            "ACTIVE",
+        ),
+        StateMsg(
+            0.0,
+            2,
+            (1e-300, 2.5e17, 1, float("nan")),
+            (0.0,) * 3,
+            (0.0, 0.0, 0.0, 1.0),
+            (0.0,) * 3,
+            (0.0,) * 3,
+            0.0,
+            0.0,
+            "ACTIVE",
+        ),
+    ]
+    times = [0, 1_234_567_890_123]
+    assert frame_transforms_json([s.quaternion_xyzw for s in states], times) == [
+        frame_transform_json(s, t) for s, t in zip(states, times, strict=True)
+    ]
+
+
+def test_writer_hold_keeps_records_out_of_the_file(tmp_path: Path) -> None:
+    with (tmp_path / "h.mcap").open("wb") as fh:
+        w = McapWriter(fh, chunk_size=100)
+        size = fh.tell()
+        w.hold()
+        w.register_schema("s", "jsonschema", b"{}")
+        held = w.release()
+        assert fh.tell() == size and held
+        w.discard_spool()
