@@ -379,7 +379,9 @@ class ProcessSink:
                         frame[4],
                     )
         if eof and not self._closed and not self._dead:
-            # Every writer of the back pipe is gone: the I/O process has exited.
+            # Every writer of the back pipe is gone: the I/O process has exited, or is exiting
+            # (its descriptors close before it can be reaped: wait that moment for its status).
+            self._proc.join(timeout=0.1)
             self._fail(f"the recorder process {_exit_text(self._proc.exitcode)}")
             self._dead = True
 
