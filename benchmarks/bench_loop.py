@@ -89,15 +89,18 @@ def bench_rerun_and_report(log: Path) -> list[str]:
     from rig.report import report
 
     out = []
-    # The re-run (rig replay --rerun): without a new log on the compiled kernel (numba) and on
-    # the Python fast path; with a new log (the Python fast path feeding the recorder); and, in
-    # the same run, both through the full Loop (devices, asyncio, Loop.process), the reference.
+    # The re-run (rig replay --rerun): without and with a new log, on the compiled kernel
+    # (numba; the new log built by rig.rerun_log) and on the Python fast path (the new log by
+    # the recorder's I/O process); and, in the same run, both through the full Loop (devices,
+    # asyncio, Loop.process), the reference.
+    new = log.with_suffix(".rerun.mcap")
     runs: tuple[tuple[str, dict[str, Any]], ...] = (
         ("no new log, compiled kernel", dict(out=None)),
         ("no new log, Python", dict(out=None, compiled=False)),
-        ("new log, Python", dict(out=log.with_suffix(".rerun.mcap"))),
+        ("new log, compiled kernel", dict(out=new)),
+        ("new log, Python", dict(out=new, compiled=False)),
         ("no new log, via Loop", dict(out=None, fast=False)),
-        ("new log, via Loop", dict(out=log.with_suffix(".rerun.mcap"), fast=False)),
+        ("new log, via Loop", dict(out=new, fast=False)),
     )
     for label, kw in runs:
         r = asyncio.run(rerun(log, **kw))
@@ -107,12 +110,15 @@ def bench_rerun_and_report(log: Path) -> list[str]:
             f"re-run of a {n:.0f} s log, {label:<28} {r.realtime_factor:6.1f}x real time"
             f"  {us:6.1f} us/tick  engine {r.engine:<8} (target 50x)"
         )
-    # A 60 s log for the report figure, and its re-runs without a new log.
+    # A 60 s log for the report figure, and its re-runs.
     long = log.with_name("long.mcap")
     asyncio.run(run_lockstep(RigConfig(), 60.0, long))
+    long_new = long.with_suffix(".rerun.mcap")
     long_runs: tuple[tuple[str, dict[str, Any]], ...] = (
         ("no new log, compiled kernel", dict(out=None)),
         ("no new log, Python", dict(out=None, compiled=False)),
+        ("new log, compiled kernel", dict(out=long_new)),
+        ("new log, Python", dict(out=long_new, compiled=False)),
     )
     for label, kw in long_runs:
         r = asyncio.run(rerun(long, **kw))

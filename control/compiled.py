@@ -79,8 +79,9 @@ BoolArray = npt.NDArray[np.bool_]
     CP_GB2,
     CP_HAS_FF,
     CP_K_BETA,
-) = range(20)
-CP_SIZE = 20
+    CP_EPSILON,
+) = range(21)
+CP_SIZE = 21
 SATURATION_CODES = {"none": 0, "clip": 1, "prioritized": 2}
 # Layout of the estimator's parameters ``ep`` and of a probe's row of ``pr``.
 EP_Q2, EP_R2, EP_GATE2, EP_S2MAX, EP_MAX_AGE, EP_MAX_V, EP_REOPEN, EP_MIN_PROBES = range(8)
@@ -88,6 +89,33 @@ PR_D, PR_RXD, PR_DIND, PR_K, PR_OFFSET = 0, 3, 6, 7, 8
 # The estimator's state ``es``: wind (3), covariance upper triangle (6), filter time, has time.
 # Supervisor mode of a tick: anything else, ARMED, ACTIVE.
 MODE_OTHER, MODE_ARMED, MODE_ACTIVE = 0, 1, 2
+# The estimator's status (WindEstimate.status), as STATUS_NAMES[code].
+STATUS_UNAVAILABLE, STATUS_DEGRADED, STATUS_OK = 0, 1, 2
+STATUS_NAMES = ("unavailable", "degraded", "ok")
+# Layout of a row of ``out``, the logged fields of a tick (see rerun_ticks): the ControlOutput,
+# the measured rate (gyro bias removed), whether the feed-forward was applied, the estimate.
+OUT_THRUST = 0  # thrust_N (4), before the supervisor's gate
+OUT_DEMAND = 4  # thrust_demand_N (4)
+OUT_SATURATED = 8  # saturated (4), 1.0 or 0.0
+OUT_V = 12  # v (3)
+OUT_V_APPLIED = 15  # v_applied (3)
+OUT_DELTA = 18  # delta (3)
+OUT_U = 21  # u (3)
+OUT_E_R = 24  # e_R (3)
+OUT_E_OMEGA = 27  # e_Omega_rad_s (3)
+OUT_PSI = 30
+OUT_THETA = 31  # error angle (rad)
+OUT_LEMMA1 = 32
+OUT_PROP2 = 33
+OUT_M_FF = 34  # M_aero_ff_Nm (3)
+OUT_USE_FF = 37  # 1.0 if the feed-forward was applied
+OUT_OMEGA = 38  # the rate the controller used (3)
+OUT_WIND = 41  # wind_B_m_s (3)
+OUT_STD = 44  # std_B_m_s (3)
+OUT_STATUS = 47  # STATUS_* code
+OUT_N_USED = 48
+OUT_N_REJECTED = 49
+OUT_SIZE = 50
 
 _T27 = 134217729.0  # 2**27 + 1, Veltkamp's splitter
 
@@ -347,7 +375,7 @@ def _predict(
 
 
 @njit(
-    "b1(f8, i8[::1], f8[::1], f8[::1], f8, f8, f8, f8[::1], f8[::1], f8[:, ::1], b1[::1],"
+    "i8(f8, i8[::1], f8[::1], f8[::1], f8, f8, f8, f8[::1], f8[::1], f8[:, ::1], b1[::1],"
     " f8[::1], i8[::1], i8[::1])",
     cache=True,
 )
@@ -366,10 +394,10 @@ def _estimate(
     last_ok: FloatArray,
     streak: IntArray,
     counts: IntArray,
-) -> bool:
+) -> int:
     """WindEstimator.update on this tick's samples (probe idx, time pt, raw dp pdp, already in
-    the reference's order: probe index, then stably sorted by time here); whether the status
-    is "ok"."""
+    the reference's order: probe index, then stably sorted by time here); the status as
+    STATUS_UNAVAILABLE, STATUS_DEGRADED or STATUS_OK."""
     n = last_ok.size
     m = idx.size
     if m > 0:
@@ -461,15 +489,17 @@ def _estimate(
         if last_ok[i] >= horizon:
             mask |= 1 << i
             n_live += 1
-    if n_live == 0 or n_live < ep[EP_MIN_PROBES]:
-        return False
-    return inplane[mask]
+    if n_live == 0:
+        return STATUS_UNAVAILABLE
+    if n_live < ep[EP_MIN_PROBES]:
+        return STATUS_DEGRADED
+    return STATUS_OK if inplane[mask] else STATUS_DEGRADED
 
 
 @njit(
     "i8(i8, i8, f8[::1], f8[:, ::1], f8[:, ::1], i8[::1], b1[::1], b1[::1], f8[:, ::1],"
     " i8[::1], i8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[:, ::1], b1[::1], f8[:, ::1],"
-    " f8[::1], f8[::1], i8[::1], i8[::1], f8[::1], f8[:, ::1])",
+    " f8[::1], f8[::1], i8[::1], i8[::1], f8[::1], f8[:, ::1], f8[:, ::1])",
     cache=True,
 )
 def rerun_ticks(
@@ -497,10 +527,12 @@ def rerun_ticks(
     counts: IntArray,
     e_I: FloatArray,
     cmd: FloatArray,
+    out: FloatArray,
 ) -> int:
     """Ticks ``start`` to ``stop - 1``: the commands into ``cmd``; the estimator's state (es,
     last_ok, streak, counts) and the integrator e_I carried in place. Returns -1, or the first
-    tick the kernel does not reproduce (see the module docstring).
+    tick the kernel does not reproduce (see the module docstring). Unless ``out`` has no rows,
+    ``out[k]`` receives what tick k logs besides the command (the OUT_* layout).
 
     Per tick k: unit quaternion quat[k] (x, y, z, w), raw body rate omega[k], time t_s[k]
     (s since the origin), mode[k] (MODE_*), degraded[k], and the setpoint: level[k] (R_d = I,
@@ -516,6 +548,10 @@ def rerun_ticks(
     has_gb = not (gb0 == 0.0 and gb1 == 0.0 and gb2 == 0.0)
     k_beta = cp[CP_K_BETA]
     xp, beta_t, phi_t = table[0], table[1], table[2]
+    full = out.shape[0] > 0
+    T_margin = Tmax - T0  # control_step_flat's T' (Lemma 1)
+    if T_margin > T0:
+        T_margin = T0
     for k in range(start, stop):
         # control.so3.R_flat_from_quat
         x, y, z, w = quat[k, 0], quat[k, 1], quat[k, 2], quat[k, 3]
@@ -534,7 +570,9 @@ def rerun_ticks(
             p, q, r = p - gb0, q - gb1, r - gb2
 
         a0, a1 = pptr[k], pptr[k + 1]
-        ok = _estimate(
+        used0 = counts[0]
+        rejected0 = counts[1] + counts[2] + counts[3] + counts[4] + counts[5]
+        status = _estimate(
             t_s[k],
             pidx[a0:a1],
             pt[a0:a1],
@@ -551,7 +589,8 @@ def rerun_ticks(
             counts,
         )
         Mx = My = Mz = 0.0
-        if flow and ok and not degraded[k]:
+        use_ff = flow and status == STATUS_OK and not degraded[k]
+        if use_ff:
             # FlowFeedForward.moment and eq2_moment (whose hypot is the same number again)
             wx, wy = es[0], es[1]
             s = _hypot(wx, wy)
@@ -596,8 +635,60 @@ def rerun_ticks(
             or (t3 < 0.0 or t3 > Tmax)
             or (t4 < 0.0 or t4 > Tmax)
         )
+        d_1, d_2, d_3, d_4 = t1, t2, t3, t4
         if any_sat and sat != 0.0:
             t1, t2, t3, t4 = saturated_thrust(v1, v2, v3, T0, Tmax, sat)
+        if full:
+            o = out[k]
+            o[OUT_THRUST], o[OUT_THRUST + 1], o[OUT_THRUST + 2], o[OUT_THRUST + 3] = t1, t2, t3, t4
+            o[OUT_DEMAND], o[OUT_DEMAND + 1] = d_1, d_2
+            o[OUT_DEMAND + 2], o[OUT_DEMAND + 3] = d_3, d_4
+            o[OUT_SATURATED] = 1.0 if d_1 < 0.0 or d_1 > Tmax else 0.0
+            o[OUT_SATURATED + 1] = 1.0 if d_2 < 0.0 or d_2 > Tmax else 0.0
+            o[OUT_SATURATED + 2] = 1.0 if d_3 < 0.0 or d_3 > Tmax else 0.0
+            o[OUT_SATURATED + 3] = 1.0 if d_4 < 0.0 or d_4 > Tmax else 0.0
+            o[OUT_V], o[OUT_V + 1], o[OUT_V + 2] = v1, v2, v3
+            if any_sat and sat != 0.0:  # allocation.virtual_inputs of the saturated thrusts
+                o[OUT_V_APPLIED] = t3 - t4
+                o[OUT_V_APPLIED + 1] = t2 - t1
+                o[OUT_V_APPLIED + 2] = (t3 + t4) - (t1 + t2)
+            else:
+                o[OUT_V_APPLIED], o[OUT_V_APPLIED + 1], o[OUT_V_APPLIED + 2] = v1, v2, v3
+            o[OUT_DELTA], o[OUT_DELTA + 1], o[OUT_DELTA + 2] = d1, d2, d3
+            o[OUT_U], o[OUT_U + 1], o[OUT_U + 2] = u1, u2, u3
+            o[OUT_E_R], o[OUT_E_R + 1], o[OUT_E_R + 2] = eR1, eR2, eR3
+            o[OUT_E_OMEGA], o[OUT_E_OMEGA + 1], o[OUT_E_OMEGA + 2] = eW1, eW2, eW3
+            # The error angle and Ψ (control_step_flat: atan2 of |e_R| and the trace)
+            if level[k]:
+                E00 = 1.0 - 2.0 * (y * y + z * z)
+                E11 = 1.0 - 2.0 * (x * x + z * z)
+                E22 = 1.0 - 2.0 * (x * x + y * y)
+            else:
+                E00, E11, E22 = sp[k, 0], sp[k, 4], sp[k, 8]
+            theta = math.atan2(
+                math.sqrt(eR1 * eR1 + eR2 * eR2 + eR3 * eR3), 0.5 * ((E00 + E11 + E22) - 1.0)
+            )
+            sh = math.sin(0.5 * theta)
+            o[OUT_PSI] = 2.0 * sh * sh
+            o[OUT_THETA] = theta
+            a = abs(2.0 * v2) + abs(v3)
+            c = abs(2.0 * v1) + abs(v3)
+            o[OUT_LEMMA1] = 4.0 * T_margin - (c if c > a else a)
+            a = abs(2.0 * d2) + abs(d3)
+            c = abs(2.0 * d1) + abs(d3)
+            o[OUT_PROP2] = 4.0 * T_margin - (c if c > a else a) - cp[CP_EPSILON]
+            o[OUT_M_FF], o[OUT_M_FF + 1], o[OUT_M_FF + 2] = Mx, My, Mz
+            o[OUT_USE_FF] = 1.0 if use_ff else 0.0
+            o[OUT_OMEGA], o[OUT_OMEGA + 1], o[OUT_OMEGA + 2] = p, q, r
+            o[OUT_WIND], o[OUT_WIND + 1], o[OUT_WIND + 2] = es[0], es[1], es[2]
+            o[OUT_STD] = math.sqrt(es[3])
+            o[OUT_STD + 1] = math.sqrt(es[6])
+            o[OUT_STD + 2] = math.sqrt(es[8])
+            o[OUT_STATUS] = status
+            o[OUT_N_USED] = counts[0] - used0
+            o[OUT_N_REJECTED] = (
+                counts[1] + counts[2] + counts[3] + counts[4] + counts[5] - rejected0
+            )
         if kI > 0.0 and any_sat:
             eI1, eI2, eI3 = e_I[0], e_I[1], e_I[2]  # anti-windup
         md = mode[k]
@@ -632,8 +723,10 @@ def controller_vector(
     dt: float,
     gyro_bias: tuple[float, float, float],
     feedforward: FlowFeedForward | None,
+    epsilon_N: float = 0.0,
 ) -> FloatArray:
-    """The ``cp`` vector of :func:`rerun_ticks`."""
+    """The ``cp`` vector of :func:`rerun_ticks` (``epsilon_N`` enters only the logged Prop. 2
+    slack)."""
     cp = np.zeros(CP_SIZE)
     cp[CP_K_R], cp[CP_K_OMEGA], cp[CP_K_I] = k_R, k_Omega, k_I
     cp[CP_I_LIMIT] = integral_limit
@@ -650,6 +743,7 @@ def controller_vector(
     cp[CP_GB0], cp[CP_GB1], cp[CP_GB2] = gyro_bias
     cp[CP_HAS_FF] = 1.0 if feedforward is not None else 0.0
     cp[CP_K_BETA] = feedforward.k_beta if feedforward is not None else 0.0
+    cp[CP_EPSILON] = epsilon_N
     return cp
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any, ClassVar, get_args, get_origin, get_type_hints
 
@@ -253,6 +254,11 @@ def as_dict(msg: Any) -> dict[str, Any]:
 def encode(msg: Any) -> bytes:
     """The JSON payload of a message (compact UTF-8; NaN and inf become null)."""
     return _ENCODER.encode(msg)
+
+
+def encode_many(msgs: Iterable[Any]) -> list[bytes]:
+    """:func:`encode` of each message."""
+    return list(map(_ENCODER.encode, msgs))
 
 
 def decode(cls: type[Any], payload: bytes) -> Any:

@@ -521,13 +521,13 @@ async def rerun(
             raise ConfigError(
                 f"{config}: {len(cfg.probe)} probes configured, the log has {len(base.probe)}"
             )
-    if out is None and fast and compiled:
+    if fast and compiled:
         try:
             import control.compiled  # noqa: F401  # numba loads its cached kernels here
         except ImportError:
             pass
         else:
-            res = _compiled_rerun(path, cfg, time.perf_counter())
+            res = _compiled_rerun(path, cfg, time.perf_counter(), out)
             if res is not None:
                 return res
     clock = ManualClock(0)
@@ -747,6 +747,22 @@ class _ProbeCol(msgspec.Struct, gc=False):
     differential_pressure_Pa: float | None
 
 
+class _ProbeLogCol(msgspec.Struct, gc=False):
+    seq: int
+    probe: int
+    differential_pressure_Pa: float | None
+    temperature_K: float | None
+
+
+class _EscCol(msgspec.Struct, gc=False):
+    index: int
+    rpm: float | None
+    voltage_V: float | None
+    current_A: float | None
+    temperature_K: float | None
+    error_count: int
+
+
 # Typed where the kernel takes numbers: a null (a logged NaN) or a wrong type is a
 # msgspec.ValidationError, and the log goes the reference way. gc=False: these hold numbers
 # only (no cycles), and untracked they cost the collector nothing while a log is decoded.
@@ -757,6 +773,16 @@ _COLUMN_DECODERS: dict[str, Callable[[Any], Any]] = {
     "probes": msgspec.json.Decoder(list[_ProbeCol]).decode,
     "events": msgspec.json.decode,
     "calibration": msgspec.json.decode,
+}
+# For a new log, the records the messages are rebuilt from: IMU and state as the reference
+# decodes them (their values are logged again as they are), probe and ESC samples typed where
+# the reference turns them into numbers (a null is NaN, as its _f gives).
+_LOG_DECODERS: dict[str, Callable[[Any], Any]] = {
+    **_COLUMN_DECODERS,
+    "imu": msgspec.json.Decoder(list[_ImuRec]).decode,
+    "state": msgspec.json.Decoder(list[_StateRec]).decode,
+    "probes": msgspec.json.Decoder(list[_ProbeLogCol]).decode,
+    "esc": msgspec.json.Decoder(list[_EscCol]).decode,
 }
 
 
@@ -789,7 +815,10 @@ def _column_plan(path: Path) -> _Plan | None:
 
 
 def _read_columns(
-    path: Path, topics: tuple[str, ...] = _COLUMN_TOPICS, plan: _Plan | None = None
+    path: Path,
+    topics: tuple[str, ...] = _COLUMN_TOPICS,
+    plan: _Plan | None = None,
+    decoders: dict[str, Callable[[Any], Any]] | None = None,
 ) -> dict[str, _Topic] | None:
     """``topics`` of a log whose every chunk has trusted message indexes (of ``plan``, read
     from the file when not given); None for any other log (or an index that points outside
@@ -802,6 +831,7 @@ def _read_columns(
         if plan is None:
             return None
     buf, channels, chunks = plan
+    decode = _COLUMN_DECODERS if decoders is None else decoders
     want = {cid: t for cid, t in channels.items() if t in topics}
     keys: dict[str, list[Any]] = {t: [] for t in topics}
     stamps: dict[str, list[Any]] = {t: [] for t in topics}
@@ -837,7 +867,7 @@ def _read_columns(
             payload = b",".join(
                 map(view.__getitem__, map(slice, (start + _MSG_DATA).tolist(), end.tolist()))
             )
-            recs[topic].extend(_COLUMN_DECODERS[topic](b"[" + payload + b"]"))
+            recs[topic].extend(decode[topic](b"[" + payload + b"]"))
             chunk_no = np.repeat(np.array(batch_chunk, dtype=np.int64)[where], counts)
             keys[topic].append((chunk_no << 40) + offsets)
             stamps[topic].append(entry[:, 0].astype(np.int64))
@@ -971,6 +1001,82 @@ class _CommandsChild:
 def compiled_commands(path: Path, cfg: RigConfig) -> tuple[Any, Any, float] | None:
     """(the re-run's commands, the logged commands, the tick period) from the compiled
     kernel, as float64 arrays of shape (ticks, 4); None where it does not apply."""
+    run = compiled_run(path, cfg, full=False)
+    return None if run is None else (run.cmd, run.logged, run.dt)
+
+
+@dataclass(slots=True)
+class KernelRun:
+    """What the compiled kernel computed from a log, and (``full``) what a new log of the
+    re-run needs besides: rig.rerun_log builds the reference's messages from it."""
+
+    cmd: Any
+    """(ticks, 4) the commands."""
+    logged: Any
+    """(messages, 4) the logged commands."""
+    dt: float
+    full: bool = False
+    out: Any = None
+    """(ticks, control.compiled.OUT_SIZE): the rest of each tick's ControlOutput and estimate."""
+    loop: Loop | None = None
+    clock: ManualClock | None = None
+    cols: dict[str, _Topic] | None = None
+    imu: list[Any] | None = None
+    """The runnable ticks' IMU records (the reference's _ImuRec)."""
+    t_ns: Any = None
+    """(ticks,) the samples' log times."""
+    t_s: Any = None
+    t0: int = 0
+    modes: list[str] | None = None
+    q_d: list[Any] | None = None
+    """The setpoint quaternion each tick logs (Loop._q_d)."""
+    segment: Any = None
+    """(ticks,) the parameter segment of each tick: an index into ``cps``."""
+    cps: list[Any] | None = None
+    row: Any = None
+    """(IMU messages,) each one's tick, -1 for the ones not run."""
+    probe_sel: Any = None
+    """Positions in cols["probes"] of each tick's new probe samples, as (tick, probe index)."""
+    probe_row: Any = None
+    probe_t_s: Any = None
+    captured: list[tuple[int, str, Any, int]] | None = None
+    """(order key, topic, message, log time) the Loop put while the run was prepared: the
+    logged calibrations, at their place between ticks."""
+
+
+class _Capture:
+    """A sink that keeps what the Loop puts, each with the order key in force."""
+
+    def __init__(self) -> None:
+        self.key = 0
+        self.items: list[tuple[int, str, Any, int]] = []
+        self.dropped = 0
+
+    def put(self, topic: str, msg: Any, t_ns: int) -> None:
+        self.items.append((self.key, topic, msg, t_ns))
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+# Where a tick's messages go in a new log: key (tick + 1) * SLOTS + slot (tick -1: before the
+# first), the order Loop.put_tick and the calibrations between ticks give.
+SLOTS = 128
+SLOT_IMU, SLOT_STATE, SLOT_TF, SLOT_CONTROL = 0, 1, 2, 3
+SLOT_PROBES = 4  # + probe index (< 16)
+SLOT_ESC = 20  # + ESC index
+SLOT_WIND = 24
+SLOT_EVENTS = 25  # + event number (< 32)
+SLOT_LOOP = 57
+SLOT_CALIBRATION = 58  # + calibration number (< 70)
+
+
+def compiled_run(path: Path, cfg: RigConfig, *, full: bool) -> KernelRun | None:
+    """The compiled kernel's run over ``path`` (with what a new log needs when ``full``);
+    None where it does not apply."""
     if len(cfg.probe) > 16:
         return None  # the kernel tabulates the 2^n sets of live probes
     plan = _column_plan(path)
@@ -978,14 +1084,14 @@ def compiled_commands(path: Path, cfg: RigConfig) -> tuple[Any, Any, float] | No
         return None
     child = _CommandsChild(path, plan)
     try:
-        return _compiled_commands(path, cfg, plan, child)
+        return _compiled_run(path, cfg, plan, child, full)
     finally:
         child.close()
 
 
-def _compiled_commands(
-    path: Path, cfg: RigConfig, plan: _Plan, child: _CommandsChild
-) -> tuple[Any, Any, float] | None:
+def _compiled_run(
+    path: Path, cfg: RigConfig, plan: _Plan, child: _CommandsChild, full: bool
+) -> KernelRun | None:
     import numpy as np
 
     from control import compiled as cc
@@ -993,13 +1099,16 @@ def _compiled_commands(
 
     n_probes = len(cfg.probe)
     topics = tuple(t for t in _COLUMN_TOPICS if t != "control")
+    if full:
+        topics += ("esc",)
     try:
-        cols = _read_columns(path, topics, plan)
+        cols = _read_columns(path, topics, plan, _LOG_DECODERS if full else None)
     except msgspec.ValidationError:
         return None
     if cols is None or not cols["imu"].recs:
         return None
     clock = ManualClock(0)
+    capture = _Capture() if full else None
     estimator = WindEstimator(probe_models(cfg), cfg.estimator)
     feedforward = feedforward_for(cfg.plant)
     loop = Loop(
@@ -1008,7 +1117,7 @@ def _compiled_commands(
         _Probes(clock, n_probes),
         _Escs(clock),
         clock=clock,
-        sink=None,
+        sink=capture,
         supervisor_cls=_FollowingSupervisor,
         wind=estimator,
         feedforward=feedforward,
@@ -1037,10 +1146,14 @@ def _compiled_commands(
             events.setdefault(k, []).append(ev)
     cals: dict[int, list[tuple[int, dict[str, Any]]]] = {}
     cal_topic = cols["calibration"]
+    n_before = 0
     for k, t, d in zip(
         cal_topic.tick.tolist(), cal_topic.t_ns.tolist(), cal_topic.recs, strict=True
     ):
         if k < 0:
+            if capture is not None:
+                capture.key = SLOT_CALIBRATION + n_before
+                n_before += 1
             _apply_calibration(loop, clock, (t, d))  # before the first sample, as it comes
         else:
             cals.setdefault(k, []).append((t, d))
@@ -1109,6 +1222,7 @@ def _compiled_commands(
             dt=loop.dt,
             gyro_bias=loop.gyro_bias,
             feedforward=loop.feedforward,
+            epsilon_N=params.epsilon_N,
         )
         return cp, estimator.compiled_probe_rows()
 
@@ -1133,6 +1247,7 @@ def _compiled_commands(
     segments.append((0, *current))
     level_now = True
     degraded_now = False
+    qd_changes: list[tuple[int, Any]] = [(0, loop._q_d)]  # (tick, Loop._q_d from then on)
     for j, k in enumerate(runnable):
         if k not in busy and level_now:
             continue
@@ -1146,6 +1261,8 @@ def _compiled_commands(
                 current = new
                 segments.append((j, *current))
         loop.set_setpoint_quaternion(qd_of[k])
+        if full and loop._q_d is not qd_changes[-1][1]:
+            qd_changes.append((j, loop._q_d))
         setpoint = loop.setpoint
         level_now = _is_level_hold(setpoint)
         if not level_now:
@@ -1167,7 +1284,11 @@ def _compiled_commands(
         if j + 1 < m and degraded_now != bool(degraded[j + 1]):
             degraded[j + 1 :] = degraded_now  # decided during this tick, for the next ones
         if k in cals:
-            for cal in cals[k]:
+            if capture is not None and len(cals[k]) > SLOTS - SLOT_CALIBRATION:
+                return None
+            for c, cal in enumerate(cals[k]):
+                if capture is not None:
+                    capture.key = (j + 1) * SLOTS + SLOT_CALIBRATION + c
                 _apply_calibration(loop, clock, cal)
             new = vector()
             if not (np.array_equal(new[0], current[0]) and np.array_equal(new[1], current[1])):
@@ -1178,6 +1299,7 @@ def _compiled_commands(
     table = cc.feedforward_table(loop.feedforward)
     e_I = np.array(loop.cstate.e_I, dtype=np.float64)
     cmd = np.zeros((m, 4), dtype=np.float64)
+    out = np.zeros((m if full else 0, cc.OUT_SIZE), dtype=np.float64)
     for si, (start, cp, pr) in enumerate(segments):
         stop = segments[si + 1][0] if si + 1 < len(segments) else m
         if stop <= start:
@@ -1185,35 +1307,68 @@ def _compiled_commands(
         bad = cc.rerun_ticks(
             start, stop, t_s, quat, omega, mode_code, degraded, level, sp, pptr, pidx_a,
             pt_a, pdp_a, cp, ep, pr, inplane, table, es, last_ok, streak, counts, e_I, cmd,
+            out,
         )  # fmt: skip
         if bad >= 0:
             return None
     logged = child.result()
     if logged is None or logged.ndim != 2 or logged.shape[1] != 4 or not np.isfinite(logged).all():
         return None
-    return cmd, logged, loop.dt
+    run = KernelRun(cmd, logged, loop.dt)
+    if not full:
+        return run
+    # Which segment (parameters) and setpoint quaternion each tick had.
+    starts = np.array([a for a, _cp, _pr in segments], dtype=np.int64)
+    run.segment = np.searchsorted(starts, np.arange(m), side="right") - 1
+    q_at = np.array([j for j, _q in qd_changes], dtype=np.int64)
+    q_idx = np.searchsorted(q_at, np.arange(m), side="right") - 1
+    q_vals = [q for _j, q in qd_changes]
+    run.full, run.out, run.loop, run.clock, run.cols, run.imu = True, out, loop, clock, cols, imu
+    run.t_ns = imu_t_ns if m == n_imu else imu_t_ns[runnable]
+    run.t_s, run.t0, run.modes = t_s, t0, modes
+    run.q_d = [q_vals[i] for i in q_idx.tolist()]
+    run.cps = [cp for _a, cp, _pr in segments]
+    run.row, run.probe_sel, run.probe_row, run.probe_t_s = row, sel, p_row[sel], pt_a
+    run.captured = capture.items if capture is not None else []
+    return run
 
 
-def _compiled_rerun(path: Path, cfg: RigConfig, wall0: float) -> RerunResult | None:
-    """The re-run's result from the compiled kernel, or None where it does not apply."""
+def _compiled_rerun(
+    path: Path, cfg: RigConfig, wall0: float, out: Path | None = None
+) -> RerunResult | None:
+    """The re-run's result from the compiled kernel (and its new log at ``out``, by
+    rig.rerun_log), or None where it does not apply."""
     import numpy as np
 
     try:
-        got = compiled_commands(path, cfg)
+        run = compiled_run(path, cfg, full=out is not None)
     except (ValueError, TypeError, OverflowError):
         # A log the columns cannot hold (a seq beyond int64, a mode the supervisor does not
         # know, a command the loop refuses): the reference path raises what it raises.
         return None
-    if got is None:
+    if run is None:
         return None
-    cmd, logged, dt = got
+    cmd, logged, dt = run.cmd, run.logged, run.dt
     m = len(cmd)
     n = min(m, len(logged))
     if n == 0:
         raise LogError(f"{path}: no ticks to re-run")
+    if out is not None:
+        from rig.rerun_log import write_log
+
+        write_log(run, cfg, out)
     same = bool((cmd[:n] == logged[:n]).all())
     diffs = None if same else np.abs(cmd[:n] - logged[:n]).max(axis=1).tolist()
-    return _result(diffs, n, same and m == len(logged), dt, wall0, cfg, None, "compiled")
+    return _result(
+        diffs,
+        n,
+        same and m == len(logged),
+        dt,
+        wall0,
+        cfg,
+        None if out is None else str(out),
+        "compiled",
+    )
 
 
 def _f(x: Any) -> float:

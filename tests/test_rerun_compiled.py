@@ -49,7 +49,7 @@ def rough(tmp_path_factory: pytest.TempPathFactory) -> Path:
 async def test_commands_equal_the_python_rerun(rough: Path, tmp_path: Path, variant: str) -> None:
     config = None if variant == "logged" else variant_config(tmp_path, variant, *VARIANTS[variant])
     # The reference: the Python re-run's new log holds every command it sent.
-    ref = await rerun(rough, tmp_path / "ref.mcap", config=config)
+    ref = await rerun(rough, tmp_path / "ref.mcap", config=config, compiled=False)
     assert ref.engine == "python"
     expected = np.array(
         [m.data["thrust_cmd_N"] for m in iter_messages(tmp_path / "ref.mcap", ["control"])]
@@ -165,7 +165,7 @@ async def test_commands_applied_mid_run(commanded: Path, tmp_path: Path) -> None
     reasons = [m.data["reason"] for m in iter_messages(commanded, ["events"])]
     for _t, name, _p in COMMANDS:
         assert any(r.startswith(name) for r in reasons), name
-    ref = await rerun(commanded, tmp_path / "ref.mcap")
+    ref = await rerun(commanded, tmp_path / "ref.mcap", compiled=False)
     assert ref.engine == "python" and ref.identical  # the reference reproduces the log
     expected = np.array(
         [m.data["thrust_cmd_N"] for m in iter_messages(tmp_path / "ref.mcap", ["control"])]

@@ -1,0 +1,141 @@
+"""The compiled re-run's new log (rig/rerun_log.py) against the Python re-run's: the same
+messages (topic, sequence, log and publish time, payload bytes), the same statistics and the
+same chunks, on logs that go through every branch (gusts, a setpoint off level, probe
+drop-outs with their events, ESC faults, calibrations, commands mid-run) under other
+configurations."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+pytest.importorskip("numba")
+
+from rough import ROUGH, variant_config
+from test_rerun_compiled import VARIANTS, commanded  # noqa: F401  # commanded: the fixture
+
+from rig.config import RigConfig
+from rig.dryrun import run_lockstep
+from rig.logio import LogError
+from rig.replay import rerun
+from rig.scenario import scenario_from_dict
+
+
+@pytest.fixture(scope="module")
+def rough(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    # A probe calibration before the run and one mid-run: logged CalibrationMsg between ticks.
+    spec = {**ROUGH, "duration_s": 1.7}
+    sc = scenario_from_dict(spec, RigConfig())
+    log = tmp_path_factory.mktemp("rerunlog") / "rough.mcap"
+    asyncio.run(run_lockstep(sc.config, sc.duration_s, log, scenario=sc))
+    return log
+
+
+def _contents(path: Path) -> tuple[list[tuple[Any, ...]], Any, list[tuple[int, int, int]]]:
+    from mcap.reader import make_reader
+
+    with path.open("rb") as fh:
+        reader = make_reader(fh)
+        msgs = [
+            (c.topic, m.sequence, m.log_time, m.publish_time, m.data)
+            for _s, c, m in reader.iter_messages(log_time_order=False)
+        ]
+        summary = reader.get_summary()
+        assert summary is not None
+        chunks = [
+            (ci.chunk_start_offset, ci.chunk_length, ci.uncompressed_size)
+            for ci in summary.chunk_indexes
+        ]
+        return msgs, summary.statistics, chunks
+
+
+def _same_log(a: Path, b: Path) -> list[tuple[Any, ...]]:
+    ma, sa, ca = _contents(a)
+    mb, sb, cb = _contents(b)
+    assert len(ma) == len(mb)
+    for x, y in zip(ma, mb, strict=True):
+        assert x == y
+    assert sa == sb
+    assert ca == cb
+    assert a.stat().st_size == b.stat().st_size  # only the creation time differs
+    return ma
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+async def test_new_log_equals_the_python_reruns(rough: Path, tmp_path: Path, variant: str) -> None:
+    config = None if variant == "logged" else variant_config(tmp_path, variant, *VARIANTS[variant])
+    ref = await rerun(rough, tmp_path / "ref.mcap", config=config, compiled=False)
+    got = await rerun(rough, tmp_path / "new.mcap", config=config)
+    assert (ref.engine, got.engine) == ("python", "compiled")
+    assert got.log == str(tmp_path / "new.mcap")
+    assert (got.ticks, got.identical, got.max_abs_thrust_diff_N, got.rms_thrust_diff_N) == (
+        ref.ticks,
+        ref.identical,
+        ref.max_abs_thrust_diff_N,
+        ref.rms_thrust_diff_N,
+    )
+    msgs = _same_log(tmp_path / "ref.mcap", tmp_path / "new.mcap")
+    topics = {m[0] for m in msgs}
+    assert {"imu", "state", "/tf", "control", "probes", "esc", "wind", "loop"} <= topics
+    if variant == "logged":
+        # The probe drop-outs' events are in the log (from the probe watch).
+        events = [m[4] for m in msgs if m[0] == "events"]
+        assert any(b"silent" in e for e in events) and any(b"back" in e for e in events)
+
+
+async def test_commands_mid_run_and_calibration(commanded: Path, tmp_path: Path) -> None:  # noqa: F811
+    ref = await rerun(commanded, tmp_path / "ref.mcap", compiled=False)
+    got = await rerun(commanded, tmp_path / "new.mcap")
+    assert got.engine == "compiled" and got.identical and ref.identical
+    msgs = _same_log(tmp_path / "ref.mcap", tmp_path / "new.mcap")
+    assert any(m[0] == "calibration" for m in msgs)
+
+
+def _with_gyro_bias(src: Path, dst: Path, bias: list[float]) -> None:
+    """A copy of ``src`` (written by the recorder) whose calibrations carry ``bias``."""
+    import json
+
+    from mcap.reader import make_reader
+
+    from rig.messages import MESSAGE_TYPES
+    from rig.recorder import TF_TOPIC, Recorder
+
+    classes = {cls.TOPIC: cls for cls in MESSAGE_TYPES}
+    with src.open("rb") as fi:
+        reader = make_reader(fi)
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        rec = Recorder(dst, chunk_size=65536, metadata=meta)
+        for _schema, channel, msg in reader.iter_messages(log_time_order=False):
+            data = msg.data
+            if channel.topic == "calibration":
+                d = json.loads(data)
+                d["gyro_bias_rad_s"] = bias
+                data = json.dumps(d, separators=(",", ":")).encode()
+            if channel.topic == TF_TOPIC:
+                rec.write_transform(data, msg.log_time)
+            else:
+                rec.write_encoded(channel.topic, classes[channel.topic], data, msg.log_time)
+        rec.close()
+
+
+async def test_a_logged_gyro_bias(rough: Path, tmp_path: Path) -> None:
+    """Calibrations with a gyro bias: the rate the controller used (the logged rate less the
+    bias) is what the state messages carry, in both re-runs."""
+    biased = tmp_path / "biased.mcap"
+    _with_gyro_bias(rough, biased, [0.002, -0.001, 0.0005])
+    ref = await rerun(biased, tmp_path / "ref.mcap", compiled=False)
+    got = await rerun(biased, tmp_path / "new.mcap")
+    assert got.engine == "compiled"
+    assert ref.max_abs_thrust_diff_N == got.max_abs_thrust_diff_N > 0.0  # the bias matters
+    _same_log(tmp_path / "ref.mcap", tmp_path / "new.mcap")
+
+
+async def test_unwritable_log_is_a_clear_error(rough: Path, tmp_path: Path) -> None:
+    target = tmp_path / "dir.mcap"
+    target.mkdir()
+    with pytest.raises((LogError, OSError)) as err:
+        await rerun(rough, target)
+    assert "dir.mcap" in str(err.value)
