@@ -488,19 +488,6 @@ class Loop:
         if values != self._imu_values:
             self._imu_values = values
             self._imu_frozen_since_ns = imu.t_ns
-        esc_tel = self.escs.telemetry()
-        new_esc = []
-        for i, e in enumerate(esc_tel):
-            if e is not None and e.t_ns != self._esc_seen[i]:
-                self._esc_seen[i] = e.t_ns
-                new_esc.append(e)
-                self._esc_last_ns[i] = e.t_ns
-                self._esc_errors[i] = e.error_count
-                if self._esc_error_base[i] is None:
-                    self._esc_error_base[i] = e.error_count
-        # The ESC watchdog looks at the quietest ESC: one silent motor is a lost motor.
-        last = self._esc_last_ns
-        self._last_esc_ns = min(t for t in last if t is not None) if None not in last else None
 
         # Wind estimate and the flow-sensing feed-forward (off while probes are degraded).
         # An exception here (a bug, a NaN the math refused) must not leave the motors on the
@@ -566,6 +553,12 @@ class Loop:
         self.last_output = out
         self.stats.record(imu, t_start, t_cmd)
 
+        # --- after the command: ESC telemetry ----------------------------------------------
+        # Nothing in the command needs it, and decoding the ESCs' status transfers (four every
+        # 20 ms) before the command added most of a millisecond to those ticks' latency. The
+        # watchdog sees it on the next tick, 1.25 ms later, against a timeout of 100s of ms.
+        new_esc = self._esc_telemetry()
+
         # --- after the command: messages ------------------------------------------------
         self._seq += 1
         seq = self._seq
@@ -576,6 +569,22 @@ class Loop:
             self._pending_events.clear()
             return
         self.put_tick(sink, imu, t_s, seq, state, control, new_probes, new_esc, est)
+
+    def _esc_telemetry(self) -> list[EscTelemetry]:
+        """The ESC samples that arrived since the last tick, into the watchdog's state."""
+        new_esc = []
+        for i, e in enumerate(self.escs.telemetry()):
+            if e is not None and e.t_ns != self._esc_seen[i]:
+                self._esc_seen[i] = e.t_ns
+                new_esc.append(e)
+                self._esc_last_ns[i] = e.t_ns
+                self._esc_errors[i] = e.error_count
+                if self._esc_error_base[i] is None:
+                    self._esc_error_base[i] = e.error_count
+        # The ESC watchdog looks at the quietest ESC: one silent motor is a lost motor.
+        last = self._esc_last_ns
+        self._last_esc_ns = min(t for t in last if t is not None) if None not in last else None
+        return new_esc
 
     def tick_messages(
         self,
