@@ -86,6 +86,12 @@ class Device(abc.ABC):
         self._period_s = 0.0
         self._detail = ""
 
+    def readable_fds(self) -> list[tuple[int, Callable[[], object]]]:
+        """(file descriptor, callback) pairs for a real-time runner to call whenever the fd
+        is readable, so that what arrives between ticks is received and decoded then, not in
+        the next tick before its command. Empty (the default): polled in the tick only."""
+        return []
+
     # --- lifecycle ----------------------------------------------------------------------
     async def open(self) -> None:
         if self._closed:

@@ -161,13 +161,21 @@ class LiveRunner:
         gc.freeze()
         gc.set_threshold(50_000, 50, 100)
         error: BaseException | None = None
+        # CAN frames are received and decoded as they arrive, between ticks (one reader per
+        # descriptor: the probes and the ESCs may share a bus).
+        readers = loop.readable_fds()
+        for fd, calls in readers.items():
+            aloop.add_reader(fd, _call_all, calls)
         try:
             while not self._stop.is_set():
                 if time.monotonic() - wall0 >= max_duration_s:
                     self.request_stop("duration reached")
                     break
                 try:
-                    imu = await asyncio.wait_for(loop.imu.read(), timeout)
+                    # asyncio.timeout, not wait_for: no task per sample, so the tick starts in
+                    # the loop iteration after the sample's, not two later.
+                    async with asyncio.timeout(timeout):
+                        imu = await loop.imu.read()
                 except (TimeoutError, DeviceTimeout):
                     # No IMU: stop the motors now and say so; keep waiting for the link.
                     if sup.motors_enabled:
@@ -199,6 +207,8 @@ class LiveRunner:
             sup.failsafe(self._now_s(), f"unhandled error: {type(err).__name__}: {err}")
             self.request_stop(f"error: {type(err).__name__}")
         finally:
+            for fd in readers:
+                aloop.remove_reader(fd)
             loop.escs.stop()
             loop.flush_events(loop.clock.now_ns())
             self._push_status(force=True)
@@ -216,6 +226,11 @@ class LiveRunner:
         if error is not None and not isinstance(error, (KeyboardInterrupt, asyncio.CancelledError)):
             raise error
         return res
+
+
+def _call_all(calls: list[Callable[[], object]]) -> None:
+    for call in calls:
+        call()
 
 
 __all__ = ["LiveResult", "LiveRunner"]

@@ -353,6 +353,14 @@ class Loop:
         names = [p.name for p in cfg.probe]
         self._probe_names = names
 
+    def readable_fds(self) -> dict[int, list[Callable[[], object]]]:
+        """The probes' and ESCs' :meth:`drivers.base.Device.readable_fds`, by descriptor."""
+        out: dict[int, list[Callable[[], object]]] = {}
+        for dev in (self.probes, self.escs):
+            for fd, call in dev.readable_fds():
+                out.setdefault(fd, []).append(call)
+        return out
+
     # --- time -----------------------------------------------------------------------------
     def set_time_origin(self, t0_ns: int) -> None:
         """Messages carry t_s = (t − t0): dry runs put t = 0 at the release of the stand."""

@@ -274,6 +274,17 @@ class _CanLink:
                 )
         return delta, what
 
+    def fileno(self) -> int | None:
+        """The bus interface's file descriptor, if it has one (SLCAN, SocketCAN)."""
+        bus = self.bus
+        if bus is None:
+            return None
+        try:
+            fd = bus.bus.fileno()
+        except (NotImplementedError, AttributeError, OSError, ValueError):
+            return None  # python-can's virtual bus, and interfaces without one
+        return fd if isinstance(fd, int) and fd >= 0 else None
+
     @property
     def frames_seen(self) -> int:
         """Frames of our types received since open (any node), defects included."""
@@ -388,6 +399,10 @@ class DroneCanProbes(ProbeArray):
 
     async def _close_internal(self) -> None:
         self._link.close()
+
+    def readable_fds(self) -> list[tuple[int, Callable[[], object]]]:
+        fd = self._link.fileno() if self._open else None
+        return [] if fd is None else [(fd, self.latest)]
 
     def _poll_internal(self) -> list[ProbeSample]:
         frames = self._link.receive(self._note_bad)
@@ -607,6 +622,10 @@ class DroneCanEscs(EscBank):
         except DriverIOError:
             self.send_failures += 1  # our own status matters less than the command
         self._status_tid = (self._status_tid + 1) & 31
+
+    def readable_fds(self) -> list[tuple[int, Callable[[], object]]]:
+        fd = self._link.fileno() if self._open else None
+        return [] if fd is None else [(fd, self.telemetry)]
 
     def _poll_internal(self) -> list[EscTelemetry]:
         frames = self._link.receive(self._note_bad)

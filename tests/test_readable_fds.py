@@ -1,0 +1,106 @@
+"""CAN received between ticks: the DroneCAN drivers on an SLCAN adapter name its descriptor
+(drivers.base.Device.readable_fds), the Loop groups the callbacks by descriptor, and the
+real-time runner calls them when the descriptor is readable, so a probe sample is decoded (and
+stamped) when it arrives, not in the next tick."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Any
+
+import numpy as np
+
+from control.probes import ProbeModel
+from drivers.base import ManualClock
+from drivers.canbus import CanBusPool
+from drivers.dronecan.drivers import DroneCanEscs, DroneCanProbes
+from drivers.twins import WireTwins
+from rig.config import _default_probes
+from rig.runtime import Loop
+from sim.params import StandParams
+from sim.sensors import SensorsConfig
+from sim.stand import InitialCondition, Stand
+
+GEOMETRY = _default_probes()
+
+
+def _twins(clock: ManualClock) -> WireTwins:
+    world = Stand(
+        StandParams(),
+        InitialCondition(axis_angle_deg=(1.0, 0.0, 0.0, 5.0)),
+        sensors=SensorsConfig(ideal=True),
+        probes=tuple(ProbeModel.from_geometry(g) for g in GEOMETRY),
+        rng=np.random.default_rng(1),
+        rotor_model="static",
+    )
+    world.hold()
+    return WireTwins(
+        probe_options=DroneCanProbes.Config(),
+        esc_options=DroneCanEscs.Config(),
+        probe_geometry=GEOMETRY,
+        world=world,
+        clock=clock,
+        rng=np.random.default_rng(1),
+        slcan=True,
+    )
+
+
+async def test_slcan_drivers_share_one_descriptor_and_decode_on_arrival() -> None:
+    clock = ManualClock(0)
+    twins = _twins(clock)
+    try:
+        path = twins.slcan_path
+        assert path is not None
+        pool = CanBusPool()
+        cfg: dict[str, Any] = {"interface": "slcan", "channel": path}
+        probes = DroneCanProbes("probes", clock, DroneCanProbes.Config(**cfg), GEOMETRY, pool=pool)
+        escs = DroneCanEscs("escs", clock, DroneCanEscs.Config(**cfg), pool=pool)
+        assert probes.readable_fds() == [] and escs.readable_fds() == []  # not open yet
+        await probes.open()
+        await escs.open()
+        assert twins.slcan is not None and twins.slcan.wait_until_open(5.0)
+        (fd_p, call_p), (fd_e, call_e) = probes.readable_fds()[0], escs.readable_fds()[0]
+        assert fd_p == fd_e  # one adapter, one bus
+        loop = Loop.__new__(Loop)  # only readable_fds is under test
+        loop.probes, loop.escs = probes, escs
+        assert loop.readable_fds() == {fd_p: [call_p, call_e]}
+        # A frame from the twin makes the descriptor readable; the callback decodes it.
+        aloop = asyncio.get_running_loop()
+        hits: list[int] = []
+
+        def on_readable() -> None:
+            hits.append(clock.now_ns())
+            for call in (call_p, call_e):
+                call()
+
+        aloop.add_reader(fd_p, on_readable)
+        try:
+            deadline = time.monotonic() + 10.0
+            while all(s is None for s in probes._latest):
+                assert time.monotonic() < deadline, "no probe sample decoded by the reader"
+                clock.advance(1_250_000)
+                twins.step()
+                await asyncio.sleep(0.002)
+        finally:
+            aloop.remove_reader(fd_p)
+        assert hits
+        stamped = [s.t_ns for s in probes._latest if s is not None]
+        assert min(stamped) >= hits[0]  # stamped by the reader's call, on arrival
+        await probes.close()
+        await escs.close()
+        assert len(pool) == 0
+    finally:
+        twins.close()
+
+
+async def test_virtual_bus_drivers_have_no_descriptor() -> None:
+    clock = ManualClock(0)
+    pool = CanBusPool()
+    cfg: dict[str, Any] = {"interface": "virtual", "channel": "readable-fds-test"}
+    probes = DroneCanProbes("probes", clock, DroneCanProbes.Config(**cfg), GEOMETRY, pool=pool)
+    await probes.open()
+    try:
+        assert probes.readable_fds() == []  # python-can's virtual bus: polled in the tick
+    finally:
+        await probes.close()
