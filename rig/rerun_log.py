@@ -27,7 +27,6 @@ import math
 import mmap
 import os
 import tempfile
-from collections import deque
 from itertools import repeat
 from pathlib import Path
 from typing import Any
@@ -492,9 +491,11 @@ def _events(run: KernelRun, dst: _Out) -> None:
 
 
 def _stats(run: KernelRun, dst: _Out) -> None:
-    """Loop statistics every STATS_EVERY ticks (LoopStats.message on the state that
-    LoopStats.record gives: the periods between the ticked samples, their sequence gaps, and
-    no time between sample and command)."""
+    """Loop statistics every STATS_EVERY ticks: :func:`rig.runtime.stats_message` of the
+    aggregates LoopStats.record keeps (the periods between the ticked samples in integer ns,
+    their sequence gaps, and no time between sample and command)."""
+    from rig.runtime import stats_message
+
     assert run.loop is not None and run.imu is not None
     loop = run.loop
     every = loop.STATS_EVERY
@@ -502,23 +503,31 @@ def _stats(run: KernelRun, dst: _Out) -> None:
     at = np.arange(every - 1, m, every)  # ticks whose seq is a multiple of STATS_EVERY
     if at.size == 0:
         return
-    stats = loop.stats
-    window = stats.window
-    t = run.t_ns
-    periods = ((t[1:] - t[:-1]) * 1e-9).tolist()
+    window = loop.stats.window
+    periods = np.diff(run.t_ns).tolist()  # Python ints: sums of squares stay exact
     seqs = np.array([d.seq for d in run.imu], dtype=np.int64)
     gaps = seqs[1:] - seqs[:-1] - 1
     missed = np.concatenate(([0], np.cumsum(np.where(gaps > 0, gaps, 0))))
     datas = []
     for j in at.tolist():
-        stats.ticks = j + 1
-        stats._periods = deque(periods[max(0, j - window) : j], maxlen=window)
-        n = min(j + 1, window)
-        stats._latency = deque(repeat(0.0, n), maxlen=window)
-        stats._compute = deque(repeat(0.0, n), maxlen=window)
-        stats.missed_imu = int(missed[j])  # (no overruns: no time passes in a tick)
-        datas.append(encode(stats.message(float(run.t_s[j]), 0)))
-    dst.add(datas, t[at], (at + 1) * SLOTS + SLOT_LOOP)
+        w = periods[max(0, j - window) : j]
+        msg = stats_message(
+            float(run.t_s[j]),
+            ticks=j + 1,
+            window=min(j + 1, window),
+            n_periods=len(w),
+            period_sum_ns=sum(w),
+            period_sq_ns2=sum(x * x for x in w),
+            period_max_ns=max(w) if w else None,
+            latency_p50_ns=0,
+            latency_max_ns=0,
+            compute_max_ns=0,
+            overruns=0,
+            missed_imu=int(missed[j]),
+            dropped=0,
+        )
+        datas.append(encode(msg))
+    dst.add(datas, run.t_ns[at], (at + 1) * SLOTS + SLOT_LOOP)
 
 
 def write_log(run: KernelRun, cfg: RigConfig, path: Path) -> None:

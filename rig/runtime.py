@@ -9,6 +9,7 @@ the ESC command is out, so recording and publishing never sit between a sample a
 
 from __future__ import annotations
 
+import bisect
 import math
 import tempfile
 import time
@@ -176,14 +177,25 @@ class SummaryTracker:
 
 
 class LoopStats:
-    """Tick period, jitter, latency and overruns over a sliding window."""
+    """Tick period, jitter, latency and overruns over a sliding window.
+
+    Kept in integer nanoseconds and updated per tick in O(1) (the period's sum and sum of
+    squares, exact; sliding maxima; the latencies in a sorted list): a tick that publishes
+    the statistics spent 400 us on them in a real-time run when they were computed over the
+    window then. :func:`stats_message` turns the aggregates into the message (rig/rerun_log.py
+    builds a re-run's from the same integers)."""
 
     def __init__(self, period_s: float, window: int) -> None:
         self.period_s = period_s
         self.window = window
-        self._periods: deque[float] = deque(maxlen=window)
-        self._latency: deque[float] = deque(maxlen=window)
-        self._compute: deque[float] = deque(maxlen=window)
+        self._periods: deque[int] = deque()
+        self._p_sum = 0
+        self._p_sq = 0
+        self._p_max: deque[tuple[int, int]] = deque()  # (index, period), decreasing
+        self._n_periods = 0
+        self._latency: deque[int] = deque()
+        self._lat_sorted: list[int] = []
+        self._c_max: deque[tuple[int, int]] = deque()  # (tick, compute time), decreasing
         self._last_sample_ns: int | None = None
         self._last_seq: int | None = None
         self.ticks = 0
@@ -193,49 +205,105 @@ class LoopStats:
 
     def record(self, sample: ImuSample, t_start_ns: int, t_cmd_ns: int) -> None:
         self.ticks += 1
+        window = self.window
         if self._last_sample_ns is not None:
-            self._periods.append((sample.t_ns - self._last_sample_ns) * 1e-9)
+            p = sample.t_ns - self._last_sample_ns
+            periods = self._periods
+            if len(periods) == window:
+                old = periods.popleft()
+                self._p_sum -= old
+                self._p_sq -= old * old
+            periods.append(p)
+            self._p_sum += p
+            self._p_sq += p * p
+            i = self._n_periods
+            self._n_periods = i + 1
+            _slide_max(self._p_max, i, p, window)
         if self._last_seq is not None and sample.seq > self._last_seq + 1:
             self.missed_imu += sample.seq - self._last_seq - 1
         self._last_sample_ns, self._last_seq = sample.t_ns, sample.seq
-        self._latency.append((t_cmd_ns - sample.t_ns) * 1e-9)
-        compute = (t_cmd_ns - t_start_ns) * 1e-9
-        self._compute.append(compute)
-        if compute > self.period_s:
+        lat = t_cmd_ns - sample.t_ns
+        latency, ordered = self._latency, self._lat_sorted
+        if len(latency) == window:
+            del ordered[bisect.bisect_left(ordered, latency.popleft())]
+        latency.append(lat)
+        bisect.insort(ordered, lat)
+        compute = t_cmd_ns - t_start_ns
+        _slide_max(self._c_max, self.ticks, compute, window)
+        if compute * 1e-9 > self.period_s:
             self.overruns += 1
             self.overruns_in_row += 1
         else:
             self.overruns_in_row = 0
 
     def message(self, t_s: float, dropped: int) -> LoopStatsMsg:
-        # numpy over the window: a tick that publishes the statistics spends about 80 us on
-        # them, not the 150-185 us of Python sums over 800 periods (measured here); and
-        # rig/rerun_log.py calls this too, so a re-run's log has the same figures.
-        p = _window(self._periods)
-        lat = np.sort(_window(self._latency))
-        mean = float(p.mean())
-        var = float(np.square(p - mean).mean())
-        return LoopStatsMsg(
-            t_s=t_s,
+        ordered = self._lat_sorted
+        return stats_message(
+            t_s,
             ticks=self.ticks,
             window=len(self._latency),
-            period_mean_ms=mean * 1e3,
-            period_jitter_ms=math.sqrt(var) * 1e3,
-            period_max_ms=float(p.max()) * 1e3,
-            latency_p50_us=float(lat[len(lat) // 2]) * 1e6,
-            latency_max_us=float(lat[-1]) * 1e6,
-            compute_max_us=max(self._compute, default=math.nan) * 1e6,
+            n_periods=len(self._periods),
+            period_sum_ns=self._p_sum,
+            period_sq_ns2=self._p_sq,
+            period_max_ns=self._p_max[0][1] if self._p_max else None,
+            latency_p50_ns=ordered[len(ordered) // 2] if ordered else None,
+            latency_max_ns=ordered[-1] if ordered else None,
+            compute_max_ns=self._c_max[0][1] if self._c_max else None,
             overruns=self.overruns,
             missed_imu=self.missed_imu,
-            sink_dropped=dropped,
+            dropped=dropped,
         )
 
 
-def _window(values: deque[float]) -> Any:
-    """A window's values as an array; [NaN] for an empty window."""
-    if not values:
-        return np.array([math.nan])
-    return np.fromiter(values, dtype=np.float64, count=len(values))
+def _slide_max(q: deque[tuple[int, int]], i: int, value: int, window: int) -> None:
+    """Push value number ``i`` into the decreasing deque of a sliding maximum over ``window``."""
+    while q and q[-1][1] <= value:
+        q.pop()
+    q.append((i, value))
+    if q[0][0] <= i - window:
+        q.popleft()
+
+
+def stats_message(
+    t_s: float,
+    *,
+    ticks: int,
+    window: int,
+    n_periods: int,
+    period_sum_ns: int,
+    period_sq_ns2: int,
+    period_max_ns: int | None,
+    latency_p50_ns: int | None,
+    latency_max_ns: int | None,
+    compute_max_ns: int | None,
+    overruns: int,
+    missed_imu: int,
+    dropped: int,
+) -> LoopStatsMsg:
+    """The loop statistics message of a window's integer aggregates (NaN where empty)."""
+    nan = math.nan
+    if n_periods:
+        mean_ns = period_sum_ns / n_periods  # int / int: correctly rounded
+        var_ns2 = (period_sq_ns2 * n_periods - period_sum_ns * period_sum_ns) / (
+            n_periods * n_periods
+        )
+        jitter_ms = math.sqrt(var_ns2) * 1e-6
+    else:
+        mean_ns = jitter_ms = nan
+    return LoopStatsMsg(
+        t_s=t_s,
+        ticks=ticks,
+        window=window,
+        period_mean_ms=mean_ns * 1e-6,
+        period_jitter_ms=jitter_ms,
+        period_max_ms=nan if period_max_ns is None else period_max_ns * 1e-6,
+        latency_p50_us=nan if latency_p50_ns is None else latency_p50_ns * 1e-3,
+        latency_max_us=nan if latency_max_ns is None else latency_max_ns * 1e-3,
+        compute_max_us=nan if compute_max_ns is None else compute_max_ns * 1e-3,
+        overruns=overruns,
+        missed_imu=missed_imu,
+        sink_dropped=dropped,
+    )
 
 
 _Z3 = (0.0, 0.0, 0.0)
