@@ -1074,6 +1074,27 @@ SLOT_LOOP = 57
 SLOT_CALIBRATION = 58  # + calibration number (< 70)
 
 
+def new_per_tick(row: Any, index: Any, stamp: Any, n_index: int) -> Any:
+    """What a driver's latest-per-device table and the Loop's "seen" filter pass on: of the
+    samples (each of a tick ``row``, -1 for none, and a device ``index`` below ``n_index``)
+    the last of each device in a tick, if its ``stamp`` (probe seq, ESC time) differs from
+    that device's sample of the last tick it had one. Positions, ordered by tick and device."""
+    import numpy as np
+
+    sel = np.flatnonzero((row >= 0) & (index >= 0) & (index < n_index))
+    key = row[sel] * n_index + index[sel]
+    sel = sel[np.argsort(key, kind="stable")]
+    key = row[sel] * n_index + index[sel]
+    sel = sel[np.r_[key[1:] != key[:-1], True]] if sel.size else sel  # last per (tick, device)
+    by_device = sel[np.lexsort((row[sel], index[sel]))]
+    fresh = np.ones(by_device.size, dtype=np.bool_)
+    if by_device.size > 1:
+        same = index[by_device[1:]] == index[by_device[:-1]]
+        fresh[1:] = ~(same & (stamp[by_device[1:]] == stamp[by_device[:-1]]))
+    sel = by_device[fresh]
+    return sel[np.lexsort((index[sel], row[sel]))]
+
+
 def compiled_run(path: Path, cfg: RigConfig, *, full: bool) -> KernelRun | None:
     """The compiled kernel's run over ``path`` (with what a new log needs when ``full``);
     None where it does not apply."""
@@ -1173,18 +1194,7 @@ def _compiled_run(
     p_seq = np.array([r.seq for r in pr_all.recs], dtype=np.int64)
     p_dp = np.array([r.differential_pressure_Pa for r in pr_all.recs], dtype=np.float64)
     p_row = np.where(p_tick >= 0, row[np.maximum(p_tick, 0)], -1)
-    sel = np.nonzero((p_row >= 0) & (p_probe >= 0) & (p_probe < n_probes))[0]
-    key = p_row[sel] * n_probes + p_probe[sel]
-    sel = sel[np.argsort(key, kind="stable")]
-    key = p_row[sel] * n_probes + p_probe[sel]
-    sel = sel[np.r_[key[1:] != key[:-1], True]] if sel.size else sel  # last per (tick, probe)
-    by_probe = sel[np.lexsort((p_row[sel], p_probe[sel]))]
-    fresh = np.ones(by_probe.size, dtype=np.bool_)
-    if by_probe.size > 1:
-        same_probe = p_probe[by_probe[1:]] == p_probe[by_probe[:-1]]
-        fresh[1:] = ~(same_probe & (p_seq[by_probe[1:]] == p_seq[by_probe[:-1]]))
-    sel = np.sort(by_probe[fresh])  # file order of the kept samples...
-    sel = sel[np.lexsort((p_probe[sel], p_row[sel]))]  # ...as (tick, probe index)
+    sel = new_per_tick(p_row, p_probe, p_seq, n_probes)
     pptr = np.concatenate(([0], np.cumsum(np.bincount(p_row[sel], minlength=m), dtype=np.int64)))
     pidx_a = p_probe[sel]
     pt_a = (pr_all.t_ns[sel] - t0) * 1e-9

@@ -62,6 +62,7 @@ from rig.replay import (
     SLOT_WIND,
     SLOTS,
     KernelRun,
+    new_per_tick,
 )
 
 # The topics of a re-run's log, in the order a tick puts them.
@@ -393,21 +394,10 @@ def _escs(run: KernelRun, dst: _Out) -> None:
     row = run.row
     index = np.array([r.index for r in topic.recs], dtype=np.int64)
     e_row = np.where(topic.tick >= 0, row[np.maximum(topic.tick, 0)], -1)
-    sel = np.flatnonzero((e_row >= 0) & (index >= 0) & (index < 4))
+    t = topic.t_ns
+    sel = new_per_tick(e_row, index, t, 4)
     if sel.size == 0:
         return
-    key = e_row[sel] * 4 + index[sel]
-    sel = sel[np.argsort(key, kind="stable")]
-    key = e_row[sel] * 4 + index[sel]
-    sel = sel[np.r_[key[1:] != key[:-1], True]]  # the last per (tick, ESC)
-    by_esc = sel[np.lexsort((e_row[sel], index[sel]))]
-    t = topic.t_ns
-    fresh = np.ones(by_esc.size, dtype=np.bool_)
-    if by_esc.size > 1:
-        same = index[by_esc[1:]] == index[by_esc[:-1]]
-        fresh[1:] = ~(same & (t[by_esc[1:]] == t[by_esc[:-1]]))
-    sel = by_esc[fresh]
-    sel = sel[np.lexsort((index[sel], e_row[sel]))]
     kept = [topic.recs[i] for i in sel.tolist()]
     nan = math.nan
 

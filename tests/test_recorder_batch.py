@@ -136,33 +136,13 @@ def test_packed_records_are_mcaps() -> None:
     )
 
 
+def _state(seq: int, q: tuple[Any, ...]) -> StateMsg:
+    z3 = (0.0, 0.0, 0.0)
+    return StateMsg(0.0, seq, q, z3, (0.0, 0.0, 0.0, 1.0), z3, z3, 0.0, 0.0, "ACTIVE")  # type: ignore[arg-type]
+
+
 def test_frame_transforms_batch_matches_one_by_one() -> None:
-    states = [
-        StateMsg(
-            0.0,
-            1,
-            (0.1, -0.0, 0.5, 0.8),
-            (0.0,) * 3,
-            (0.0, 0.0, 0.0, 1.0),
-            (0.0,) * 3,
-            (0.0,) * 3,
-            0.0,
-            0.0,
-            "ACTIVE",
-        ),
-        StateMsg(
-            0.0,
-            2,
-            (1e-300, 2.5e17, 1, float("nan")),
-            (0.0,) * 3,
-            (0.0, 0.0, 0.0, 1.0),
-            (0.0,) * 3,
-            (0.0,) * 3,
-            0.0,
-            0.0,
-            "ACTIVE",
-        ),
-    ]
+    states = [_state(1, (0.1, -0.0, 0.5, 0.8)), _state(2, (1e-300, 2.5e17, 1, float("nan")))]
     times = [0, 1_234_567_890_123]
     assert frame_transforms_json([s.quaternion_xyzw for s in states], times) == [
         frame_transform_json(s, t) for s, t in zip(states, times, strict=True)
