@@ -1039,6 +1039,10 @@ class KernelRun:
     """Positions in cols["probes"] of each tick's new probe samples, as (tick, probe index)."""
     probe_row: Any = None
     probe_t_s: Any = None
+    esc_sel: Any = None
+    """rig.rerun_log's cache: positions in cols["esc"] of each tick's new ESC samples."""
+    missed: Any = None
+    """rig.rerun_log's cache: the IMU samples missed up to each tick."""
     captured: list[tuple[int, str, Any, int]] | None = None
     """(order key, topic, message, log time) the Loop put while the run was prepared: the
     logged calibrations, at their place between ticks."""

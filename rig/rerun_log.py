@@ -114,9 +114,15 @@ _CHILD_TOPICS = (ControlMsg.TOPIC, WindMsg.TOPIC)
 
 
 def build_messages(
-    run: KernelRun, cfg: RigConfig, topics: tuple[str, ...] | None = None
+    run: KernelRun,
+    cfg: RigConfig,
+    topics: tuple[str, ...] | None = None,
+    lo: int = 0,
+    hi: int | None = None,
 ) -> dict[str, _Out]:
-    """The messages of the re-run's log (of ``topics``, default all), by topic, encoded."""
+    """The messages of ticks ``lo`` to ``hi - 1`` (default all) of the re-run's log (of
+    ``topics``, default all), by topic, encoded; with the calibrations after those ticks (and
+    for ``lo`` 0 before the first). Blocks must be built in order (the probe watch's state)."""
     from control import compiled as cc
     from control.compiled import SATURATION_CODES
 
@@ -124,14 +130,15 @@ def build_messages(
     assert run.cols is not None and run.modes is not None and run.q_d is not None
     assert run.cps is not None and run.captured is not None
     want = set(_KIND) if topics is None else set(topics)
-    out, imu = run.out, run.imu
-    m = len(imu)
-    t_ns = run.t_ns
-    t_s = run.t_s.tolist()
-    seq = list(range(1, m + 1))
-    tick_key = (np.arange(m, dtype=np.int64) + 1) * SLOTS
+    hi = len(run.imu) if hi is None else hi
+    out, imu = run.out[lo:hi], run.imu[lo:hi]
+    m = hi - lo
+    t_ns = run.t_ns[lo:hi]
+    t_s = run.t_s[lo:hi].tolist()
+    seq = list(range(lo + 1, hi + 1))
+    tick_key = (np.arange(lo, hi, dtype=np.int64) + 1) * SLOTS
     got = {topic: _Out() for topic, _cls in _KINDS}
-    seg = run.segment
+    seg = run.segment[lo:hi]
     cps = np.array(run.cps)
 
     if "imu" in want:
@@ -169,12 +176,12 @@ def build_messages(
                     seq,
                     quats,
                     omega,
-                    run.q_d,
+                    run.q_d[lo:hi],
                     _rows(out[:, cc.OUT_E_R : cc.OUT_E_R + 3]),
                     _rows(out[:, cc.OUT_E_OMEGA : cc.OUT_E_OMEGA + 3]),
                     out[:, cc.OUT_PSI].tolist(),
                     (out[:, cc.OUT_THETA] * _RAD_TO_DEG).tolist(),
-                    run.modes,
+                    run.modes[lo:hi],
                 ],
             ),
             t_ns,
@@ -203,7 +210,7 @@ def build_messages(
                     _rows(out[:, cc.OUT_M_FF : cc.OUT_M_FF + 3]),
                     [seg_mode[i] for i in seg.tolist()],
                     (out[:, cc.OUT_USE_FF] != 0.0).tolist(),
-                    _rows(run.cmd),
+                    _rows(run.cmd[lo:hi]),
                     repeat(0.0, m),  # IMU sample to command: no time passes in a re-run
                 ],
             ),
@@ -211,9 +218,9 @@ def build_messages(
             tick_key + SLOT_CONTROL,
         )
     if "probes" in want:
-        _probes(run, cfg, got["probes"])
+        _probes(run, cfg, got["probes"], lo, hi)
     if "esc" in want:
-        _escs(run, got["esc"])
+        _escs(run, got["esc"], lo, hi)
     if "wind" in want:
         status = [cc.STATUS_NAMES[int(c)] for c in out[:, cc.OUT_STATUS].tolist()]
         got["wind"].add(
@@ -234,11 +241,14 @@ def build_messages(
             tick_key + SLOT_WIND,
         )
     if "events" in want:
-        _events(run, got["events"])
+        _events(run, got["events"], lo, hi)
     if "loop" in want:
-        _stats(run, got["loop"])
+        _stats(run, got["loop"], lo, hi)
     if "calibration" in want:
+        key_lo, key_hi = (lo + 1) * SLOTS if lo else 0, (hi + 1) * SLOTS
         for key, topic, msg, lt in run.captured:
+            if not key_lo <= key < key_hi:
+                continue
             if topic != CalibrationMsg.TOPIC:
                 raise AssertionError(f"the re-run put {topic!r} while it was prepared")
             got[topic].add([encode(msg)], [lt], [key])
@@ -254,8 +264,8 @@ class _Builder:
     rest; a pipe would make the child wait for the reader). If there is no fork, or the child
     fails, :meth:`result` builds them here."""
 
-    def __init__(self, run: KernelRun, cfg: RigConfig) -> None:
-        self.run, self.cfg = run, cfg
+    def __init__(self, run: KernelRun, cfg: RigConfig, lo: int, hi: int) -> None:
+        self.run, self.cfg, self.lo, self.hi = run, cfg, lo, hi
         self.pid: int | None = None
         self.file: Any = None
         if not hasattr(os, "fork"):
@@ -271,7 +281,7 @@ class _Builder:
             code = 1
             try:
                 gc.disable()
-                got = build_messages(run, cfg, _CHILD_TOPICS)
+                got = build_messages(run, cfg, _CHILD_TOPICS, lo, hi)
                 parts: list[bytes] = []
                 for topic in _CHILD_TOPICS:
                     o = got[topic]
@@ -310,7 +320,7 @@ class _Builder:
                         got = _unpack(mm)
         self.close()
         if got is None:  # no child, or it failed: build them here
-            got = build_messages(self.run, self.cfg, _CHILD_TOPICS)
+            got = build_messages(self.run, self.cfg, _CHILD_TOPICS, self.lo, self.hi)
         return got
 
     def close(self) -> None:
@@ -352,11 +362,13 @@ def _unpack(blob: Any) -> dict[str, _Out] | None:
     return got if pos == len(blob) else None
 
 
-def _probes(run: KernelRun, cfg: RigConfig, dst: _Out) -> None:
-    """The new probe samples of each tick (Loop.put_tick's ProbeMsg)."""
+def _probes(run: KernelRun, cfg: RigConfig, dst: _Out, lo: int, hi: int) -> None:
+    """The new probe samples of ticks lo to hi - 1 (Loop.put_tick's ProbeMsg)."""
     assert run.cols is not None
     recs = run.cols["probes"].recs
-    sel = run.probe_sel.tolist()
+    mine = (run.probe_row >= lo) & (run.probe_row < hi)
+    sel_a, row_a, t_s_a = run.probe_sel[mine], run.probe_row[mine], run.probe_t_s[mine]
+    sel = sel_a.tolist()
     if not sel:
         return
     kept = [recs[i] for i in sel]
@@ -370,7 +382,7 @@ def _probes(run: KernelRun, cfg: RigConfig, dst: _Out) -> None:
         _encode_all(
             ProbeMsg,
             [
-                run.probe_t_s.tolist(),
+                t_s_a.tolist(),
                 [r.seq for r in kept],
                 probe,
                 [names[i] for i in probe],
@@ -378,24 +390,26 @@ def _probes(run: KernelRun, cfg: RigConfig, dst: _Out) -> None:
                 temp,
             ],
         ),
-        run.cols["probes"].t_ns[run.probe_sel],
-        (run.probe_row + 1) * SLOTS + SLOT_PROBES + np.array(probe, dtype=np.int64),
+        run.cols["probes"].t_ns[sel_a],
+        (row_a + 1) * SLOTS + SLOT_PROBES + np.array(probe, dtype=np.int64),
     )
 
 
-def _escs(run: KernelRun, dst: _Out) -> None:
-    """The new ESC telemetry of each tick: of each ESC's samples in a tick the last, if its
-    time differs from that ESC's sample of the last tick it had one (EscBank.telemetry and
-    the Loop's filter), in ESC order (Loop.put_tick's EscMsg)."""
+def _escs(run: KernelRun, dst: _Out, lo: int, hi: int) -> None:
+    """The new ESC telemetry of ticks lo to hi - 1: of each ESC's samples in a tick the last,
+    if its time differs from that ESC's sample of the last tick it had one (EscBank.telemetry
+    and the Loop's filter), in ESC order (Loop.put_tick's EscMsg)."""
     assert run.cols is not None
     topic = run.cols["esc"]
     if not topic.recs:
         return
-    row = run.row
     index = np.array([r.index for r in topic.recs], dtype=np.int64)
-    e_row = np.where(topic.tick >= 0, row[np.maximum(topic.tick, 0)], -1)
+    e_row = np.where(topic.tick >= 0, run.row[np.maximum(topic.tick, 0)], -1)
+    if run.esc_sel is None:  # the whole log's, once
+        run.esc_sel = new_per_tick(e_row, index, topic.t_ns, 4)
+    sel = run.esc_sel
+    sel = sel[(e_row[sel] >= lo) & (e_row[sel] < hi)]
     t = topic.t_ns
-    sel = new_per_tick(e_row, index, t, 4)
     if sel.size == 0:
         return
     kept = [topic.recs[i] for i in sel.tolist()]
@@ -422,9 +436,10 @@ def _escs(run: KernelRun, dst: _Out) -> None:
     )
 
 
-def _events(run: KernelRun, dst: _Out) -> None:
-    """The probe watch's events (Loop._watch_probes), from its own code, at each tick where a
-    probe falls silent or comes back."""
+def _events(run: KernelRun, dst: _Out, lo: int, hi: int) -> None:
+    """The probe watch's events (Loop._watch_probes), from its own code, at each tick from lo
+    to hi - 1 where a probe falls silent or comes back (blocks in order: the Loop keeps which
+    probes are lost)."""
     assert run.loop is not None and run.clock is not None and run.modes is not None
     loop, clock = run.loop, run.clock
     sel = run.probe_sel
@@ -434,10 +449,10 @@ def _events(run: KernelRun, dst: _Out) -> None:
     p_t = run.cols["probes"].t_ns[sel]
     p_idx = np.array([run.cols["probes"].recs[i].probe for i in sel.tolist()], dtype=np.int64)
     p_row = run.probe_row
-    m = len(run.t_s)
     now = run.t_ns
     limit_ns = loop.supervisor.limits.probe_timeout_s * 1e9
-    ticks = np.arange(m)
+    a = max(lo - 1, 0)  # the tick before the block, for what changes at its first tick
+    ticks = np.arange(a, hi)
     lost_cols = []
     probes = sorted(set(p_idx.tolist()))
     last_of: dict[int, Any] = {}
@@ -450,11 +465,12 @@ def _events(run: KernelRun, dst: _Out) -> None:
         last = np.where(seen, p_t[mine][np.maximum(at, 0)], 0)
         last_of[i] = last
         first_row[i] = int(rows[0])
-        lost_cols.append(seen & (now - last > limit_ns))
+        lost_cols.append(seen & (now[a:hi] - last > limit_ns))
     lost = np.stack(lost_cols, axis=1)
-    change = np.flatnonzero(
-        (lost != np.vstack([np.zeros((1, len(probes)), bool), lost[:-1]])).any(axis=1)
-    )
+    before = lost[:1] if lo > 0 else np.zeros((1, len(probes)), bool)
+    now_lost = lost[1:] if lo > 0 else lost
+    previous = np.vstack([before, now_lost[:-1]])
+    change = lo + np.flatnonzero((now_lost != previous).any(axis=1))
     if change.size == 0:
         return
     # Loop._probe_last_ns holds the probes in the order they were first seen (within a tick,
@@ -467,7 +483,7 @@ def _events(run: KernelRun, dst: _Out) -> None:
     times: list[int] = []
     keys: list[int] = []
     for j in change.tolist():
-        loop._probe_last_ns = {i: int(last_of[i][j]) for i in order if first_row[i] <= j}
+        loop._probe_last_ns = {i: int(last_of[i][j - a]) for i in order if first_row[i] <= j}
         clock.t_ns = int(now[j])
         sup.mode = Mode(run.modes[j])
         loop._watch_probes(float(run.t_s[j]))
@@ -480,7 +496,7 @@ def _events(run: KernelRun, dst: _Out) -> None:
     dst.add(datas, times, keys)
 
 
-def _stats(run: KernelRun, dst: _Out) -> None:
+def _stats(run: KernelRun, dst: _Out, lo: int, hi: int) -> None:
     """Loop statistics every STATS_EVERY ticks: :func:`rig.runtime.stats_message` of the
     aggregates LoopStats.record keeps (the periods between the ticked samples in integer ns,
     their sequence gaps, and no time between sample and command)."""
@@ -489,18 +505,21 @@ def _stats(run: KernelRun, dst: _Out) -> None:
     assert run.loop is not None and run.imu is not None
     loop = run.loop
     every = loop.STATS_EVERY
-    m = len(run.imu)
-    at = np.arange(every - 1, m, every)  # ticks whose seq is a multiple of STATS_EVERY
+    at = np.arange(every - 1, hi, every)  # ticks whose seq is a multiple of STATS_EVERY
+    at = at[at >= lo]
     if at.size == 0:
         return
     window = loop.stats.window
-    periods = np.diff(run.t_ns).tolist()  # Python ints: sums of squares stay exact
-    seqs = np.array([d.seq for d in run.imu], dtype=np.int64)
-    gaps = seqs[1:] - seqs[:-1] - 1
-    missed = np.concatenate(([0], np.cumsum(np.where(gaps > 0, gaps, 0))))
+    a = max(0, lo - window)  # the periods of the first message's window start here
+    periods = np.diff(run.t_ns[a:hi]).tolist()  # Python ints: sums of squares stay exact
+    if run.missed is None:  # the whole log's, once
+        seqs = np.array([d.seq for d in run.imu], dtype=np.int64)
+        gaps = seqs[1:] - seqs[:-1] - 1
+        run.missed = np.concatenate(([0], np.cumsum(np.where(gaps > 0, gaps, 0))))
+    missed = run.missed
     datas = []
     for j in at.tolist():
-        w = periods[max(0, j - window) : j]
+        w = periods[max(0, j - window) - a : j - a]
         msg = stats_message(
             float(run.t_s[j]),
             ticks=j + 1,
@@ -520,34 +539,21 @@ def _stats(run: KernelRun, dst: _Out) -> None:
     dst.add(datas, run.t_ns[at], (at + 1) * SLOTS + SLOT_LOOP)
 
 
+# Ticks built and written together: about 160 MB of messages at a time (82 s at 800 Hz), so
+# that the memory a re-run needs besides the log's columns does not grow with the log.
+BLOCK_TICKS = 1 << 16
+
+
 def write_log(run: KernelRun, cfg: RigConfig, path: Path) -> None:
-    """Write the re-run's log at ``path`` (as ``open_sink(cfg, path, "rerun")`` would)."""
+    """Write the re-run's log at ``path`` (as ``open_sink(cfg, path, "rerun")`` would), a
+    block of ticks at a time."""
     from rig.dryrun import _attachments, log_metadata
 
+    assert run.imu is not None
+    m = len(run.imu)
     enabled = gc.isenabled()
     gc.disable()  # hundreds of thousands of small objects, no cycles
     try:
-        child = _Builder(run, cfg)
-        try:
-            got = build_messages(run, cfg, tuple(t for t in _KIND if t not in _CHILD_TOPICS))
-            got.update(child.result())
-        finally:
-            child.close()
-        datas: list[bytes] = []
-        kinds, times, keys = [], [], []
-        for topic, o in got.items():
-            if not o.datas:
-                continue
-            datas.extend(o.datas)
-            kinds.append(np.full(len(o.datas), _KIND[topic], dtype=np.int64))
-            times.extend(o.t_ns)
-            keys.extend(o.keys)
-        key = np.concatenate(keys) if keys else np.zeros(0, dtype=np.int64)
-        order = np.argsort(key, kind="stable")
-        kind_of = np.concatenate(kinds)[order] if kinds else key
-        log_times = np.concatenate(times)[order] if times else key
-        ordered = [datas[i] for i in order.tolist()]
-        del datas, got
         try:
             rec = Recorder(
                 path,
@@ -555,15 +561,52 @@ def write_log(run: KernelRun, cfg: RigConfig, path: Path) -> None:
                 metadata=log_metadata(cfg, "rerun"),
                 attachments=_attachments(cfg),
             )
-            try:
+        except OSError as err:
+            raise LogError(f"{path}: cannot write the re-run's log: {err}") from err
+        try:
+            for lo in range(0, m, BLOCK_TICKS):
+                hi = min(m, lo + BLOCK_TICKS)
+                kind_of, ordered, log_times = _block(run, cfg, lo, hi)
                 rec.write_batch(_KINDS, kind_of, ordered, log_times)
-            finally:
-                rec.close()
+                del ordered
+        except OSError as err:
+            rec.abort()
+            raise LogError(f"{path}: cannot write the re-run's log: {err}") from err
+        except BaseException:
+            rec.abort()
+            raise
+        try:
+            rec.close()
         except OSError as err:
             raise LogError(f"{path}: cannot write the re-run's log: {err}") from err
     finally:
         if enabled:
             gc.enable()
+
+
+def _block(run: KernelRun, cfg: RigConfig, lo: int, hi: int) -> tuple[Any, list[bytes], Any]:
+    """Ticks lo to hi - 1's messages in log order: (kind of each, payloads, log times)."""
+    child = _Builder(run, cfg, lo, hi)
+    try:
+        others = tuple(t for t in _KIND if t not in _CHILD_TOPICS)
+        got = build_messages(run, cfg, others, lo, hi)
+        got.update(child.result())
+    finally:
+        child.close()
+    datas: list[bytes] = []
+    kinds, times, keys = [], [], []
+    for topic, o in got.items():
+        if not o.datas:
+            continue
+        datas.extend(o.datas)
+        kinds.append(np.full(len(o.datas), _KIND[topic], dtype=np.int64))
+        times.extend(o.t_ns)
+        keys.extend(o.keys)
+    key = np.concatenate(keys) if keys else np.zeros(0, dtype=np.int64)
+    order = np.argsort(key, kind="stable")
+    kind_of = np.concatenate(kinds)[order] if kinds else key
+    log_times = np.concatenate(times)[order] if times else key
+    return kind_of, [datas[i] for i in order.tolist()], log_times
 
 
 __all__ = ["build_messages", "write_log"]

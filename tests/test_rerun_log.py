@@ -139,3 +139,57 @@ async def test_unwritable_log_is_a_clear_error(rough: Path, tmp_path: Path) -> N
     with pytest.raises((LogError, OSError)) as err:
         await rerun(rough, target)
     assert "dir.mcap" in str(err.value)
+
+
+@pytest.mark.parametrize("block", [97, 800])
+async def test_the_log_built_in_blocks_is_the_same(
+    rough: Path, tmp_path: Path, block: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Blocks of ticks (odd sizes: boundaries inside probe drop-outs, statistics windows and
+    chunks) write the file a whole-log build writes."""
+    import rig.rerun_log as rl
+
+    whole = await rerun(rough, tmp_path / "whole.mcap")
+    monkeypatch.setattr(rl, "BLOCK_TICKS", block)
+    blocks = await rerun(rough, tmp_path / "blocks.mcap")
+    assert whole.engine == blocks.engine == "compiled" and whole.ticks > 10 * block // 8
+    _same_log(tmp_path / "whole.mcap", tmp_path / "blocks.mcap")
+
+
+@pytest.fixture(scope="module")
+def realtime_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real-time dry run's log: host-clock periods (uneven), latencies, missed samples."""
+    import subprocess
+    import sys
+
+    tmp = tmp_path_factory.mktemp("rt")
+    log = tmp / "rt.mcap"
+    subprocess.run(
+        [sys.executable, "-m", "rig", "sim", "--realtime", "--duration", "2.5", "--log", str(log)],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        cwd=tmp,
+        check=False,
+    )
+    if not log.exists():
+        pytest.fail("the real-time dry run wrote no log")
+    return log
+
+
+@pytest.mark.parametrize("block", [None, 97])
+async def test_a_realtime_log(
+    realtime_log: Path, tmp_path: Path, block: int | None, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import rig.rerun_log as rl
+
+    if block is not None:
+        monkeypatch.setattr(rl, "BLOCK_TICKS", block)
+    ref = await rerun(realtime_log, tmp_path / "ref.mcap", compiled=False)
+    got = await rerun(realtime_log, tmp_path / "new.mcap")
+    assert (ref.engine, got.engine) == ("python", "compiled") and got.ticks > 1000
+    msgs = _same_log(tmp_path / "ref.mcap", tmp_path / "new.mcap")
+    import json
+
+    periods = {json.loads(m[4])["period_jitter_ms"] for m in msgs if m[0] == "loop"}
+    assert len(periods) > 1  # uneven periods: the statistics windows are tested
