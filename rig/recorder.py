@@ -417,14 +417,11 @@ class McapWriter:
         log_times: Any,
         datas: Sequence[bytes],
         records_before: Sequence[tuple[int, bytes]] = (),
-        *,
-        threads: int = 0,
     ) -> None:
         """:meth:`add_message` of many messages (publish time = log time), array-wise: the same
         file, record for record. ``records_before``: (position, records) written to the file
         when the message at that position is added (a schema and channel registered there),
-        in position order. ``threads``: compress the finished chunks on this many threads
-        (0: one per core)."""
+        in position order. Finished chunks are compressed on every core."""
         n = len(datas)
         if n == 0:
             for _pos, rec in records_before:
@@ -494,8 +491,9 @@ class McapWriter:
         gkey = key[order]
         gstart = np.flatnonzero(np.r_[True, gkey[1:] != gkey[:-1]])
         gend = np.r_[gstart[1:], len(order)]
-        index_parts: list[list[bytes]] = [[] for _ in range(len(bounds) - 1)]
-        counts: list[list[tuple[int, int]]] = [[] for _ in range(len(bounds) - 1)]
+        index_parts: list[list[bytes]] = [[] for _ in range(n_done)]
+        counts: list[list[tuple[int, int]]] = [[] for _ in range(n_done)]
+        still_open: dict[int, list[tuple[int, int]]] = {}  # the open rest's index, as _index
         for k, c, a, b in zip(
             (gkey[gstart] >> 16).tolist(),
             (gkey[gstart] & 0xFFFF).tolist(),
@@ -506,6 +504,8 @@ class McapWriter:
             if k < n_done:
                 index_parts[k].append(_message_index(c, blob[16 * a : 16 * b]))
                 counts[k].append((c, b - a))
+            else:
+                still_open[c] = list(map(tuple, pairs[a:b].astype(np.int64).tolist()))
         seg_start = b_arr[:-1]
         filled = np.diff(b_arr) > 0  # the open rest may be empty
         t_lo = np.zeros(len(seg_start), dtype=np.int64)
@@ -528,8 +528,7 @@ class McapWriter:
                     raws[kk] = bytes(self._chunk) + raw if kk == 0 and head else raw
                 if len(batch) > 1:
                     res = self._zstd.multi_compress_to_buffer(
-                        [raws[kk] for kk in batch],
-                        threads=threads or -1,
+                        [raws[kk] for kk in batch], threads=-1
                     )
                     packed.update((kk, res[i].tobytes()) for i, kk in enumerate(batch))
                 else:
@@ -552,16 +551,7 @@ class McapWriter:
             # the rest stays open, as add_message leaves it
             self._t0, self._t1 = t_a, t_b
             self._chunk += records(a, b)
-            index = self._index = {}
-            last = len(bounds) - 2
-            for c, a2, b2 in zip(
-                (gkey[gstart] & 0xFFFF).tolist(),
-                gstart.tolist(),
-                gend.tolist(),
-                strict=True,
-            ):
-                if int(gkey[a2]) >> 16 == last:
-                    index[c] = list(map(tuple, pairs[a2:b2].astype(np.int64).tolist()))
+            self._index = still_open
         while p < len(pending):
             self._write(pending[p][1])
             p += 1

@@ -17,11 +17,9 @@ drives the Loop itself, the reference (tests/test_replay_fast.py compares the tw
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
 import math
 import operator
-import os
 import struct
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -39,6 +37,7 @@ from drivers.samples import EscTelemetry, ImuSample, ProbeSample
 from rig.commands import decode_command
 from rig.config import RigConfig, from_dict, load_config
 from rig.dryrun import feedforward_for, log_metadata, open_sink, probe_models
+from rig.forked import Forked
 from rig.logio import (
     _CHUNK,
     _MAGIC,
@@ -936,66 +935,43 @@ def _logged_commands(path: Path, plan: _Plan) -> Any:
 
 
 class _CommandsChild:
-    """:func:`_logged_commands` in a forked process, so that the other core decodes the
-    control channel (about a third of the reading) while this one reads the rest and runs
-    the kernel. Anything unexpected (no fork, the child failing) means decoding them here."""
+    """:func:`_logged_commands` in a forked process (rig.forked), so that the other core
+    decodes the control channel (about a third of the reading) while this one reads the rest
+    and runs the kernel. Anything unexpected (no fork, the child failing) means decoding them
+    here."""
 
     def __init__(self, path: Path, plan: _Plan) -> None:
         self.path, self.plan = path, plan
-        self.pid: int | None = None
-        self.fd: int | None = None
-        if not hasattr(os, "fork"):
-            return
-        r, w = os.pipe()
-        try:
-            pid = os.fork()
-        except OSError:
-            os.close(r)
-            os.close(w)
-            return
-        if pid == 0:  # the child: decode, write (count, bytes), leave without cleanup
-            code = 1
-            try:
-                os.close(r)
-                arr = _logged_commands(path, plan)
-                head = _I64.pack(-1 if arr is None else len(arr))
-                data = memoryview(head + (b"" if arr is None else arr.tobytes()))
-                while data:
-                    data = data[os.write(w, data) :]
-                code = 0
-            finally:
-                os._exit(code)
-        os.close(w)
-        self.pid, self.fd = pid, r
+        # (the global looked up in the child, at call time)
+        self._child = Forked(lambda: _pack_commands(_logged_commands(path, plan)))
 
     def result(self) -> Any:
-        import numpy as np
-
-        if self.pid is None or self.fd is None:
+        got = self._child.result(_unpack_commands)
+        if got is None:  # no child, or it died: decode them here
             return _logged_commands(self.path, self.plan)
-        parts = []
-        try:
-            while chunk := os.read(self.fd, 1 << 20):
-                parts.append(chunk)
-        finally:
-            self.close()
-        data = b"".join(parts)
-        if len(data) >= 8:
-            (n,) = _I64.unpack_from(data)
-            if n < 0:
-                return None
-            if len(data) == 8 + 32 * n:
-                return np.frombuffer(data, dtype=np.float64, offset=8).reshape(n, 4).copy()
-        return _logged_commands(self.path, self.plan)  # the child died: decode them here
+        return got[0]
 
     def close(self) -> None:
-        if self.fd is not None:
-            os.close(self.fd)
-            self.fd = None
-        if self.pid is not None:
-            pid, self.pid = self.pid, None
-            with contextlib.suppress(ChildProcessError):
-                os.waitpid(pid, 0)
+        self._child.close()
+
+
+def _pack_commands(arr: Any) -> bytes:
+    """(count, -1 for None) and the float64 values of :func:`_logged_commands`'s result."""
+    return _I64.pack(-1 if arr is None else len(arr)) + (b"" if arr is None else arr.tobytes())
+
+
+def _unpack_commands(data: memoryview) -> tuple[Any] | None:
+    """The inverse of :func:`_pack_commands`, as a 1-tuple; None if incomplete."""
+    import numpy as np
+
+    if len(data) < 8:
+        return None
+    (n,) = _I64.unpack_from(data)
+    if n < 0:
+        return (None,)
+    if len(data) != 8 + 32 * n:
+        return None
+    return (np.frombuffer(data, dtype=np.float64, offset=8).reshape(n, 4).copy(),)
 
 
 def compiled_commands(path: Path, cfg: RigConfig) -> tuple[Any, Any, float] | None:

@@ -21,12 +21,8 @@ tests/test_rerun_log.py compares these logs with the Python re-run's, message fo
 
 from __future__ import annotations
 
-import contextlib
 import gc
 import math
-import mmap
-import os
-import tempfile
 from itertools import repeat
 from pathlib import Path
 from typing import Any
@@ -34,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from rig.config import RigConfig
+from rig.forked import Forked
 from rig.iosink import _wire_class
 from rig.logio import LogError
 from rig.messages import (
@@ -259,98 +256,60 @@ _I64 = np.dtype("<i8")
 
 
 class _Builder:
-    """:func:`build_messages` of :data:`_CHILD_TOPICS` in a forked child, which leaves the
-    payloads, log times and keys in a temporary file (written while this process builds the
-    rest; a pipe would make the child wait for the reader). If there is no fork, or the child
-    fails, :meth:`result` builds them here."""
+    """:func:`build_messages` of :data:`_CHILD_TOPICS` in a forked child (rig.forked), which
+    hands back the payloads, log times and keys. If there is no fork, or the child fails,
+    :meth:`result` builds them here."""
 
     def __init__(self, run: KernelRun, cfg: RigConfig, lo: int, hi: int) -> None:
         self.run, self.cfg, self.lo, self.hi = run, cfg, lo, hi
-        self.pid: int | None = None
-        self.file: Any = None
-        if not hasattr(os, "fork"):
-            return
-        self.file = tempfile.TemporaryFile(prefix="flowrig-rerun-")  # noqa: SIM115 (close())
-        fd = self.file.fileno()
-        try:
-            pid = os.fork()
-        except OSError:
-            self.close()
-            return
-        if pid == 0:  # the child: build, write, leave without cleanup
-            code = 1
-            try:
-                gc.disable()
-                got = build_messages(run, cfg, _CHILD_TOPICS, lo, hi)
-                parts: list[bytes] = []
-                for topic in _CHILD_TOPICS:
-                    o = got[topic]
-                    lengths = np.fromiter(map(len, o.datas), dtype=_I64, count=len(o.datas))
-                    t = np.concatenate(o.t_ns) if o.t_ns else np.zeros(0, _I64)
-                    k = np.concatenate(o.keys) if o.keys else np.zeros(0, _I64)
-                    parts += [
-                        np.array([len(o.datas)], dtype=_I64).tobytes(),
-                        lengths.tobytes(),
-                        t.astype(_I64).tobytes(),
-                        k.astype(_I64).tobytes(),
-                        b"".join(o.datas),
-                    ]
-                data = memoryview(b"".join(parts))
-                pos = 0
-                while pos < len(data):
-                    pos += os.pwrite(fd, data[pos:], pos)
-                code = 0
-            finally:
-                os._exit(code)
-        self.pid = pid
+        self._child = Forked(lambda: _pack(build_messages(run, cfg, _CHILD_TOPICS, lo, hi)))
 
     def result(self) -> dict[str, _Out]:
-        got: dict[str, _Out] | None = None
-        if self.pid is not None:
-            pid, self.pid = self.pid, None
-            try:
-                _pid, status = os.waitpid(pid, 0)
-            except ChildProcessError:
-                status = 1
-            if status == 0:
-                fd = self.file.fileno()
-                size = os.fstat(fd).st_size
-                if size:
-                    with mmap.mmap(fd, size, access=mmap.ACCESS_READ) as mm:
-                        got = _unpack(mm)
-        self.close()
+        got = self._child.result(_unpack)
         if got is None:  # no child, or it failed: build them here
             got = build_messages(self.run, self.cfg, _CHILD_TOPICS, self.lo, self.hi)
         return got
 
     def close(self) -> None:
-        if self.pid is not None:
-            pid, self.pid = self.pid, None
-            with contextlib.suppress(ChildProcessError):
-                os.waitpid(pid, 0)
-        if self.file is not None:
-            self.file.close()
-            self.file = None
+        self._child.close()
 
 
-def _unpack(blob: Any) -> dict[str, _Out] | None:
-    """The child's output (see _Builder), or None if it is incomplete."""
+def _pack(got: dict[str, _Out]) -> bytes:
+    """The child's messages as bytes: per topic of _CHILD_TOPICS, (count, lengths, log times,
+    keys) as int64, then the payloads."""
+    parts: list[bytes] = []
+    for topic in _CHILD_TOPICS:
+        o = got[topic]
+        lengths = np.fromiter(map(len, o.datas), dtype=_I64, count=len(o.datas))
+        t = np.concatenate(o.t_ns) if o.t_ns else np.zeros(0, _I64)
+        k = np.concatenate(o.keys) if o.keys else np.zeros(0, _I64)
+        parts += [
+            np.array([len(o.datas)], dtype=_I64).tobytes(),
+            lengths.tobytes(),
+            t.astype(_I64).tobytes(),
+            k.astype(_I64).tobytes(),
+            b"".join(o.datas),
+        ]
+    return b"".join(parts)
+
+
+def _unpack(view: memoryview) -> dict[str, _Out] | None:
+    """The inverse of :func:`_pack`; None if incomplete."""
     got: dict[str, _Out] = {}
     pos = 0
-    view = memoryview(blob)
     for topic in _CHILD_TOPICS:
-        if pos + 8 > len(blob):
+        if pos + 8 > len(view):
             return None
-        n = int(np.frombuffer(blob, _I64, 1, pos)[0])
+        n = int(np.frombuffer(view, _I64, 1, pos)[0])
         pos += 8
-        if n < 0 or pos + 24 * n > len(blob):
+        if n < 0 or pos + 24 * n > len(view):
             return None
-        lengths = np.frombuffer(blob, _I64, n, pos)
-        t = np.frombuffer(blob, _I64, n, pos + 8 * n)
-        k = np.frombuffer(blob, _I64, n, pos + 16 * n)
+        lengths = np.frombuffer(view, _I64, n, pos)
+        t = np.frombuffer(view, _I64, n, pos + 8 * n)
+        k = np.frombuffer(view, _I64, n, pos + 16 * n)
         pos += 24 * n
         total = int(lengths.sum())
-        if pos + total > len(blob):
+        if pos + total > len(view):
             return None
         ends = (np.cumsum(lengths) + pos).tolist()
         starts = [pos, *ends[:-1]]
@@ -359,7 +318,7 @@ def _unpack(blob: Any) -> dict[str, _Out] | None:
         o.t_ns, o.keys = [t.copy()], [k.copy()]
         got[topic] = o
         pos += total
-    return got if pos == len(blob) else None
+    return got if pos == len(view) else None
 
 
 def _probes(run: KernelRun, cfg: RigConfig, dst: _Out, lo: int, hi: int) -> None:

@@ -191,7 +191,7 @@ async def test_logged_commands_without_the_forked_decoder(
     def no_fork() -> int:
         raise OSError("no fork here")
 
-    monkeypatch.setattr(rp.os, "fork", no_fork)
+    monkeypatch.setattr(os, "fork", no_fork)  # rig.forked forks
     a = await rerun(rough, None)
     monkeypatch.undo()
 
