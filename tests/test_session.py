@@ -208,7 +208,7 @@ async def test_dashboard_against_a_real_rig_over_zenoh(tmp_path: Path) -> None:
             "sim",
             "--realtime",
             "--duration",
-            "8",
+            "120",  # ended by SIGINT below; long enough that a loaded machine cannot outlast it
             "--config",
             str(cfg_path),
             "--log",
@@ -243,6 +243,7 @@ async def test_dashboard_against_a_real_rig_over_zenoh(tmp_path: Path) -> None:
                     await pilot.press("space")  # E-STOP
                     deadline = time.monotonic() + 20
                     while panel.view.mode != "ESTOP":
+                        assert proc.poll() is None, "the dry run ended before the e-stop landed"
                         assert time.monotonic() < deadline, panel.view.mode
                         await pilot.pause(0.2)
     finally:
