@@ -140,7 +140,7 @@ def test_commands_and_telemetry_over_the_bus_during_a_realtime_run(tmp_path: Pat
             "sim",
             "--realtime",
             "--duration",
-            "6",
+            "120",  # ended by SIGINT below, so a loaded machine cannot end it first
             "--config",
             str(cfg_path),
             "--log",
@@ -177,6 +177,8 @@ def test_commands_and_telemetry_over_the_bus_during_a_realtime_run(tmp_path: Pat
         assert gust.accepted, gust.reason
         assert seen["state"]["mode"] == "ACTIVE" and "thrust_cmd_N" in seen["control"]
     finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)  # the rig e-stops and closes its log
         proc.wait(60)
     events = [m.data for m in iter_messages(log, ["events"])]
     assert any(e["kind"] == "command" and e["reason"].startswith("flow_sensing") for e in events)
