@@ -50,8 +50,9 @@ class Forked:
         self.pid = pid
 
     def result(self, parse: Callable[[memoryview], T | None]) -> T | None:
-        """``parse`` of the child's bytes; None if there was no child, it failed, or ``parse``
-        found them incomplete. Waits for the child."""
+        """``parse`` of the child's bytes (a read-only view of them, which the result may
+        keep); None if there was no child, it failed, or ``parse`` found them incomplete.
+        Waits for the child."""
         got: T | None = None
         if self.pid is not None and self.file is not None:
             pid, self.pid = self.pid, None
@@ -62,12 +63,9 @@ class Forked:
             fd = self.file.fileno()
             size = os.fstat(fd).st_size
             if status == 0 and size:
-                with mmap.mmap(fd, size, access=mmap.ACCESS_READ) as mm:
-                    view = memoryview(mm)
-                    try:
-                        got = parse(view)
-                    finally:
-                        view.release()
+                # Not closed here: what parse returns may keep views of the mapping, which
+                # is unmapped when the last of them goes.
+                got = parse(memoryview(mmap.mmap(fd, size, access=mmap.ACCESS_READ)))
         self.close()
         return got
 

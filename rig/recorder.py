@@ -229,6 +229,60 @@ def _chunk_index_record(
 _COMPRESS_BATCH = 128  # chunks compressed together by add_messages
 
 
+class Payloads:
+    """Many message payloads in one buffer: payload i is ``buf[starts[i]:starts[i] +
+    lengths[i]]`` (in any order in ``buf``). :meth:`McapWriter.add_messages` takes these
+    without a bytes object per message."""
+
+    def __init__(self, buf: Any, starts: Any, lengths: Any) -> None:
+        self.buf = np.frombuffer(buf, dtype=np.uint8)
+        self.starts = np.ascontiguousarray(starts, dtype=np.int64)
+        self.lengths = np.ascontiguousarray(lengths, dtype=np.int64)
+        n = len(self.starts)
+        if self.lengths.shape != (n,) or self.starts.ndim != 1:
+            raise ValueError("Payloads: one start and one length per payload")
+        if n and (
+            int(self.starts.min()) < 0
+            or int(self.lengths.min()) < 0
+            or int((self.starts + self.lengths).max()) > len(self.buf)
+        ):
+            raise ValueError("Payloads: a payload lies outside the buffer")
+
+    @classmethod
+    def of(cls, datas: Sequence[bytes]) -> Payloads:
+        """The payloads of ``datas``, in their order."""
+        lengths = np.fromiter(map(len, datas), dtype=np.int64, count=len(datas))
+        return cls(b"".join(datas), np.cumsum(lengths) - lengths, lengths)
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+
+def _assemble_py(heads: Any, p: Payloads, a: int, b: int, out: Any, pos: int) -> int:
+    """rig.chunkjit.assemble without numba: the same bytes, by bytes.join."""
+    hb = memoryview(heads).cast("B")
+    mv = p.buf.data
+    width = heads.shape[1]
+    parts: list[Any] = [b""] * (2 * (b - a))
+    parts[0::2] = [hb[i * width : (i + 1) * width] for i in range(a, b)]
+    starts, lengths = p.starts[a:b].tolist(), p.lengths[a:b].tolist()
+    parts[1::2] = [mv[s : s + n] for s, n in zip(starts, lengths, strict=True)]
+    joined = b"".join(parts)
+    out[pos : pos + len(joined)] = np.frombuffer(joined, dtype=np.uint8)
+    return pos + len(joined)
+
+
+def _assembler() -> Any:
+    """The fastest assembly at hand: numba's (rig.chunkjit) or Python's."""
+    try:
+        from rig.chunkjit import assemble
+    except ImportError:  # no numba: the same bytes, slower
+        return lambda heads, p, a, b, out, pos: _assemble_py(heads, p, a, b, out, pos)
+    return lambda heads, p, a, b, out, pos: assemble(
+        heads, p.buf, p.starts, p.lengths, a, b, out, pos
+    )
+
+
 def _message_index(channel_id: int, entries: bytes) -> bytes:
     """A MessageIndex record: ``entries`` the packed (log time, offset) pairs, u64 each."""
     return (
@@ -415,14 +469,17 @@ class McapWriter:
         channel_ids: Any,
         sequences: Any,
         log_times: Any,
-        datas: Sequence[bytes],
+        datas: Sequence[bytes] | Payloads,
         records_before: Sequence[tuple[int, bytes]] = (),
     ) -> None:
         """:meth:`add_message` of many messages (publish time = log time), array-wise: the same
-        file, record for record. ``records_before``: (position, records) written to the file
-        when the message at that position is added (a schema and channel registered there),
-        in position order. Finished chunks are compressed on every core."""
-        n = len(datas)
+        file, record for record. ``datas``: the payloads, as bytes or :class:`Payloads`.
+        ``records_before``: (position, records) written to the file when the message at that
+        position is added (a schema and channel registered there), in position order.
+        Finished chunks are assembled in one buffer (numba where installed) and compressed on
+        every core."""
+        pl = datas if isinstance(datas, Payloads) else Payloads.of(datas)
+        n = len(pl)
         if n == 0:
             for _pos, rec in records_before:
                 self._write(rec)
@@ -430,7 +487,7 @@ class McapWriter:
         ch = np.asarray(channel_ids, dtype=np.int64)
         lt = np.asarray(log_times, dtype=np.int64)
         size = _MESSAGE_HEAD.size
-        sizes = np.fromiter(map(len, datas), dtype=np.int64, count=n) + size
+        sizes = pl.lengths + size
         ends = np.cumsum(sizes)
         starts = ends - sizes
         heads = np.empty(n, dtype=_HEAD_DTYPE)
@@ -440,16 +497,8 @@ class McapWriter:
         heads["sequence"] = np.asarray(sequences, dtype=np.uint32)
         heads["log_time"] = lt
         heads["publish_time"] = lt
-        hb = memoryview(heads.tobytes())
-        del heads
-
-        def records(a: int, b: int) -> bytes:
-            """Messages a to b - 1 as records (a chunk's share: joined one chunk at a time,
-            the allocator reuses the memory, 4x faster than one stream of the whole log)."""
-            parts: list[Any] = [b""] * (2 * (b - a))
-            parts[0::2] = [hb[i : i + size] for i in range(a * size, b * size, size)]
-            parts[1::2] = datas[a:b]
-            return b"".join(parts)
+        hv = heads.view(np.uint8).reshape(n, size)
+        assemble = _assembler()
 
         # Where the chunks end: after the message that brings the open chunk to chunk_size.
         head = len(self._chunk)
@@ -514,21 +563,37 @@ class McapWriter:
         t_hi[filled] = np.maximum.reduceat(lt, seg_start[filled])
         pending = list(records_before)
         p = 0
-        raws: dict[int, bytes] = {}
+        cum = np.concatenate(([0], ends))  # record bytes before each message
+        raws: dict[int, memoryview] = {}
         packed: dict[int, bytes] = {}
+        scratch = np.zeros(0, dtype=np.uint8)  # reused: each batch is written before the next
         for k in range(len(bounds) - 1):
             a, b = bounds[k], bounds[k + 1]
             if k < n_done and k not in raws:
-                # The next few finished chunks: what was open, then their messages;
-                # compressed on every core at once (zstandard releases the GIL; the bytes
-                # are compress()'s).
+                # The next few finished chunks (the first after what was open) assembled in
+                # one buffer and compressed on every core at once (zstandard releases the
+                # GIL; the bytes are compress()'s).
                 batch = range(k, min(k + _COMPRESS_BATCH, n_done))
-                for kk in batch:
-                    raw = records(bounds[kk], bounds[kk + 1])
-                    raws[kk] = bytes(self._chunk) + raw if kk == 0 and head else raw
+                m_a, m_b = bounds[k], bounds[batch[-1] + 1]
+                lead = head if k == 0 else 0
+                cuts = [lead + int(cum[bounds[kk]] - cum[m_a]) for kk in batch[1:]]
+                total = lead + int(cum[m_b] - cum[m_a])
+                if len(scratch) < total:
+                    scratch = np.empty(total, dtype=np.uint8)
+                if lead:
+                    scratch[:lead] = np.frombuffer(self._chunk, dtype=np.uint8)
+                assemble(hv, pl, m_a, m_b, scratch, lead)
+                view = scratch.data
+                edges = [0, *cuts, total]
+                for i, kk in enumerate(batch):
+                    raws[kk] = view[edges[i] : edges[i + 1]]
                 if len(batch) > 1:
+                    segments = np.empty((len(batch), 2), dtype=np.uint64)
+                    segments[:, 0] = edges[:-1]
+                    segments[:, 1] = np.diff(edges)
                     res = self._zstd.multi_compress_to_buffer(
-                        [raws[kk] for kk in batch], threads=-1
+                        zstandard.BufferWithSegments(view[:total], segments.tobytes()),
+                        threads=-1,
                     )
                     packed.update((kk, res[i].tobytes()) for i, kk in enumerate(batch))
                 else:
@@ -550,7 +615,9 @@ class McapWriter:
                 continue
             # the rest stays open, as add_message leaves it
             self._t0, self._t1 = t_a, t_b
-            self._chunk += records(a, b)
+            rest = np.empty(int(cum[b] - cum[a]), dtype=np.uint8)
+            assemble(hv, pl, a, b, rest, 0)
+            self._chunk += rest.data
             self._index = still_open
         while p < len(pending):
             self._write(pending[p][1])
@@ -695,7 +762,7 @@ class Recorder:
         self,
         kinds: Sequence[tuple[str, type[Any] | None]],
         kind_of: Any,
-        datas: Sequence[bytes],
+        datas: Sequence[bytes] | Payloads,
         log_times_ns: Any,
     ) -> None:
         """Append many encoded messages at once, as :meth:`write_encoded` (and

@@ -46,7 +46,7 @@ from rig.messages import (
     encode,
     encode_many,
 )
-from rig.recorder import TF_TOPIC, Recorder, frame_transforms_json
+from rig.recorder import TF_TOPIC, Payloads, Recorder, frame_transforms_json
 from rig.replay import (
     SLOT_CONTROL,
     SLOT_ESC,
@@ -81,17 +81,37 @@ _RAD_TO_DEG = 180.0 / math.pi  # math.degrees multiplies by this
 
 
 class _Out:
-    """The messages of one topic: encoded payloads, log times and order keys."""
+    """The messages of one topic: encoded payloads (``pieces``: payloads, or buffers of several
+    back to back, with each payload's length in ``lengths``), log times and order keys."""
 
     def __init__(self) -> None:
-        self.datas: list[bytes] = []
+        self.pieces: list[Any] = []
+        self.lengths: list[Any] = []
         self.t_ns: list[Any] = []
         self.keys: list[Any] = []
 
     def add(self, datas: list[bytes], t_ns: Any, keys: Any) -> None:
-        self.datas.extend(datas)
+        self.pieces.extend(datas)
+        self.lengths.append(np.fromiter(map(len, datas), dtype=np.int64, count=len(datas)))
         self.t_ns.append(np.asarray(t_ns, dtype=np.int64))
         self.keys.append(np.asarray(keys, dtype=np.int64))
+
+    def add_packed(self, buf: Any, lengths: Any, t_ns: Any, keys: Any) -> None:
+        """Payloads back to back in ``buf``."""
+        self.pieces.append(buf)
+        self.lengths.append(np.asarray(lengths, dtype=np.int64))
+        self.t_ns.append(np.asarray(t_ns, dtype=np.int64))
+        self.keys.append(np.asarray(keys, dtype=np.int64))
+
+    def __len__(self) -> int:
+        return sum(len(x) for x in self.lengths)
+
+    def payloads(self) -> list[bytes]:
+        """Each payload, as bytes (for tests)."""
+        buf = b"".join(self.pieces)
+        lengths = np.concatenate(self.lengths) if self.lengths else np.zeros(0, np.int64)
+        ends = np.cumsum(lengths).tolist()
+        return [buf[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
 
 
 def _encode_all(cls: type[Any], columns: list[Any]) -> list[bytes]:
@@ -274,27 +294,29 @@ class _Builder:
         self._child.close()
 
 
+def _cat(parts: list[Any]) -> Any:
+    return np.concatenate(parts) if parts else np.zeros(0, _I64)
+
+
 def _pack(got: dict[str, _Out]) -> bytes:
     """The child's messages as bytes: per topic of _CHILD_TOPICS, (count, lengths, log times,
     keys) as int64, then the payloads."""
-    parts: list[bytes] = []
+    parts: list[Any] = []
     for topic in _CHILD_TOPICS:
         o = got[topic]
-        lengths = np.fromiter(map(len, o.datas), dtype=_I64, count=len(o.datas))
-        t = np.concatenate(o.t_ns) if o.t_ns else np.zeros(0, _I64)
-        k = np.concatenate(o.keys) if o.keys else np.zeros(0, _I64)
+        lengths = _cat(o.lengths)
         parts += [
-            np.array([len(o.datas)], dtype=_I64).tobytes(),
-            lengths.tobytes(),
-            t.astype(_I64).tobytes(),
-            k.astype(_I64).tobytes(),
-            b"".join(o.datas),
+            np.array([len(lengths)], dtype=_I64).tobytes(),
+            lengths.astype(_I64).tobytes(),
+            _cat(o.t_ns).astype(_I64).tobytes(),
+            _cat(o.keys).astype(_I64).tobytes(),
+            *o.pieces,
         ]
     return b"".join(parts)
 
 
 def _unpack(view: memoryview) -> dict[str, _Out] | None:
-    """The inverse of :func:`_pack`; None if incomplete."""
+    """The inverse of :func:`_pack` (the payloads stay in ``view``); None if incomplete."""
     got: dict[str, _Out] = {}
     pos = 0
     for topic in _CHILD_TOPICS:
@@ -309,13 +331,10 @@ def _unpack(view: memoryview) -> dict[str, _Out] | None:
         k = np.frombuffer(view, _I64, n, pos + 16 * n)
         pos += 24 * n
         total = int(lengths.sum())
-        if pos + total > len(view):
+        if (lengths < 0).any() or pos + total > len(view):
             return None
-        ends = (np.cumsum(lengths) + pos).tolist()
-        starts = [pos, *ends[:-1]]
         o = _Out()
-        o.datas = [view[a:b].tobytes() for a, b in zip(starts, ends, strict=True)]
-        o.t_ns, o.keys = [t.copy()], [k.copy()]
+        o.add_packed(view[pos : pos + total], lengths.copy(), t.copy(), k.copy())
         got[topic] = o
         pos += total
     return got if pos == len(view) else None
@@ -543,7 +562,7 @@ def write_log(run: KernelRun, cfg: RigConfig, path: Path) -> None:
             gc.enable()
 
 
-def _block(run: KernelRun, cfg: RigConfig, lo: int, hi: int) -> tuple[Any, list[bytes], Any]:
+def _block(run: KernelRun, cfg: RigConfig, lo: int, hi: int) -> tuple[Any, Payloads, Any]:
     """Ticks lo to hi - 1's messages in log order: (kind of each, payloads, log times)."""
     child = _Builder(run, cfg, lo, hi)
     try:
@@ -552,20 +571,23 @@ def _block(run: KernelRun, cfg: RigConfig, lo: int, hi: int) -> tuple[Any, list[
         got.update(child.result())
     finally:
         child.close()
-    datas: list[bytes] = []
-    kinds, times, keys = [], [], []
+    pieces: list[Any] = []
+    kinds, lengths, times, keys = [], [], [], []
     for topic, o in got.items():
-        if not o.datas:
+        n = len(o)
+        if not n:
             continue
-        datas.extend(o.datas)
-        kinds.append(np.full(len(o.datas), _KIND[topic], dtype=np.int64))
+        pieces.extend(o.pieces)
+        kinds.append(np.full(n, _KIND[topic], dtype=np.int64))
+        lengths.extend(o.lengths)
         times.extend(o.t_ns)
         keys.extend(o.keys)
-    key = np.concatenate(keys) if keys else np.zeros(0, dtype=np.int64)
+    key = _cat(keys)
     order = np.argsort(key, kind="stable")
-    kind_of = np.concatenate(kinds)[order] if kinds else key
-    log_times = np.concatenate(times)[order] if times else key
-    return kind_of, [datas[i] for i in order.tolist()], log_times
+    size = _cat(lengths)
+    starts = np.cumsum(size) - size
+    payloads = Payloads(b"".join(pieces), starts[order], size[order])
+    return _cat(kinds)[order], payloads, _cat(times)[order]
 
 
 __all__ = ["build_messages", "write_log"]

@@ -6,16 +6,20 @@ from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
+from unittest import mock
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
 from mcap.records import Chunk, ChunkIndex, MessageIndex
 
+import rig.recorder
 from rig.messages import ControlMsg, EventMsg, ImuMsg, StateMsg
 from rig.recorder import (
     McapWriter,
+    Payloads,
     Recorder,
     _chunk_index_record,
     _chunk_record,
@@ -89,6 +93,59 @@ def test_batches_write_the_same_file(tmp_path_factory: Any, case: Any) -> None:
     b.close()
     assert (d / "b.mcap").read_bytes() == (d / "a.mcap").read_bytes()
     assert a.counts == b.counts
+
+
+def _scattered(datas: list[bytes], rng: np.random.Generator) -> Payloads:
+    """``datas`` as Payloads in one buffer, stored in a shuffled order with gaps between."""
+    order = rng.permutation(len(datas))
+    buf = bytearray(b"#")
+    starts = np.zeros(len(datas), dtype=np.int64)
+    for i in order.tolist():
+        starts[i] = len(buf)
+        buf += datas[i] + b"##"
+    return Payloads(bytes(buf), starts, [len(d) for d in datas])
+
+
+@settings(max_examples=60, deadline=None)
+@given(_case(), st.integers(0, 2**32 - 1), st.booleans())
+def test_payloads_in_one_buffer_write_the_same_file(
+    tmp_path_factory: Any, case: Any, seed: int, python: bool
+) -> None:
+    """Payloads scattered in one buffer, assembled by numba's kernel or by Python's join, give
+    the file that message-by-message writing gives."""
+    chunk, msgs, cuts, _singles = case
+    rng = np.random.default_rng(seed)
+    d = tmp_path_factory.mktemp("payloads")
+    a = Recorder(d / "a.mcap", chunk_size=chunk)
+    for kind, data, t in msgs:
+        _write_one(a, kind, data, t)
+    a.close()
+    # python: the assembly without numba
+    assembler = _python_assembler if python else rig.recorder._assembler
+    with mock.patch.object(rig.recorder, "_assembler", assembler):
+        b = Recorder(d / "b.mcap", chunk_size=chunk)
+        bounds = [0, *cuts, len(msgs)]
+        for i in range(len(bounds) - 1):
+            part = msgs[bounds[i] : bounds[i + 1]]
+            b.write_batch(
+                KINDS,
+                np.array([k for k, _d, _t in part], dtype=np.int64),
+                _scattered([x for _k, x, _t in part], rng),
+                np.array([t for _k, _d, t in part], dtype=np.int64),
+            )
+        b.close()
+    assert (d / "b.mcap").read_bytes() == (d / "a.mcap").read_bytes()
+
+
+def _python_assembler() -> Any:
+    return rig.recorder._assemble_py
+
+
+def test_payloads_refuse_what_lies_outside_their_buffer() -> None:
+    with pytest.raises(ValueError, match="outside the buffer"):
+        Payloads(b"abc", [1], [3])
+    with pytest.raises(ValueError, match="one start and one length"):
+        Payloads(b"abc", [0, 1], [1])
 
 
 def test_the_file_reads_back(tmp_path: Path) -> None:

@@ -1,0 +1,50 @@
+"""The record assembly of :meth:`rig.recorder.McapWriter.add_messages` in a numba kernel.
+
+A chunk's records are each message's 33-byte head followed by its payload. Joining them with
+``bytes.join`` costs about half a microsecond per piece, and a re-run's log has two pieces per
+message; the kernel copies them into one reused buffer at memory speed instead.
+
+numba is an optional dependency (the ``fast`` extra): without it importing this module raises
+ImportError and the recorder joins the pieces in Python, with the same bytes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+from numba import njit
+
+U8 = npt.NDArray[np.uint8]
+I64 = npt.NDArray[np.int64]
+
+
+@njit(
+    "i8(u1[:, ::1], Array(u1, 1, 'C', readonly=True), i8[::1], i8[::1], i8, i8, u1[::1], i8)",
+    cache=True,
+    nogil=True,
+)
+def _assemble(
+    heads: U8, buf: U8, starts: I64, lengths: I64, a: int, b: int, out: U8, pos: int
+) -> int:  # pragma: no cover - compiled; tests/test_recorder_batch.py runs it
+    width = heads.shape[1]
+    for i in range(a, b):
+        for j in range(width):
+            out[pos + j] = heads[i, j]
+        pos += width
+        s = starts[i]
+        n = lengths[i]
+        out[pos : pos + n] = buf[s : s + n]
+        pos += n
+    return pos
+
+
+def assemble(
+    heads: U8, buf: U8, starts: I64, lengths: I64, a: int, b: int, out: U8, pos: int
+) -> int:
+    """Write the records of messages ``a`` to ``b - 1`` into ``out`` from ``pos``: row i of
+    ``heads`` then ``buf[starts[i]:starts[i] + lengths[i]]``; return the end position."""
+    end: int = _assemble(heads, buf, starts, lengths, a, b, out, pos)
+    return end
+
+
+__all__ = ["assemble"]
