@@ -18,13 +18,25 @@ U8 = npt.NDArray[np.uint8]
 I64 = npt.NDArray[np.int64]
 
 
+_RO = "Array(u1, 1, 'C', readonly=True)"
+
+
 @njit(
-    "i8(u1[:, ::1], Array(u1, 1, 'C', readonly=True), i8[::1], i8[::1], i8, i8, u1[::1], i8)",
+    f"i8(u1[:, ::1], {_RO}, {_RO}, u1[::1], i8[::1], i8[::1], i8, i8, u1[::1], i8)",
     cache=True,
     nogil=True,
 )
 def _assemble(
-    heads: U8, buf: U8, starts: I64, lengths: I64, a: int, b: int, out: U8, pos: int
+    heads: U8,
+    buf: U8,
+    second: U8,
+    in_second: U8,
+    starts: I64,
+    lengths: I64,
+    a: int,
+    b: int,
+    out: U8,
+    pos: int,
 ) -> int:  # pragma: no cover - compiled; tests/test_recorder_batch.py runs it
     width = heads.shape[1]
     for i in range(a, b):
@@ -33,17 +45,30 @@ def _assemble(
         pos += width
         s = starts[i]
         n = lengths[i]
-        out[pos : pos + n] = buf[s : s + n]
+        if in_second[i]:
+            out[pos : pos + n] = second[s : s + n]
+        else:
+            out[pos : pos + n] = buf[s : s + n]
         pos += n
     return pos
 
 
 def assemble(
-    heads: U8, buf: U8, starts: I64, lengths: I64, a: int, b: int, out: U8, pos: int
+    heads: U8,
+    buf: U8,
+    second: U8,
+    in_second: U8,
+    starts: I64,
+    lengths: I64,
+    a: int,
+    b: int,
+    out: U8,
+    pos: int,
 ) -> int:
     """Write the records of messages ``a`` to ``b - 1`` into ``out`` from ``pos``: row i of
-    ``heads`` then ``buf[starts[i]:starts[i] + lengths[i]]``; return the end position."""
-    end: int = _assemble(heads, buf, starts, lengths, a, b, out, pos)
+    ``heads``, then payload i (``lengths[i]`` bytes from ``starts[i]`` of ``second`` where
+    ``in_second[i]``, else of ``buf``); return the end position."""
+    end: int = _assemble(heads, buf, second, in_second, starts, lengths, a, b, out, pos)
     return end
 
 

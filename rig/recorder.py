@@ -230,23 +230,38 @@ _COMPRESS_BATCH = 128  # chunks compressed together by add_messages
 
 
 class Payloads:
-    """Many message payloads in one buffer: payload i is ``buf[starts[i]:starts[i] +
-    lengths[i]]`` (in any order in ``buf``). :meth:`McapWriter.add_messages` takes these
-    without a bytes object per message."""
+    """Many message payloads in one buffer, or two: payload i is ``buf[starts[i]:starts[i] +
+    lengths[i]]`` (of ``second`` where ``in_second[i]``), in any order in the buffers.
+    :meth:`McapWriter.add_messages` takes these without a bytes object per message."""
 
-    def __init__(self, buf: Any, starts: Any, lengths: Any) -> None:
+    def __init__(
+        self,
+        buf: Any,
+        starts: Any,
+        lengths: Any,
+        *,
+        second: Any = None,
+        in_second: Any = None,
+    ) -> None:
         self.buf = np.frombuffer(buf, dtype=np.uint8)
         self.starts = np.ascontiguousarray(starts, dtype=np.int64)
         self.lengths = np.ascontiguousarray(lengths, dtype=np.int64)
         n = len(self.starts)
         if self.lengths.shape != (n,) or self.starts.ndim != 1:
             raise ValueError("Payloads: one start and one length per payload")
-        if n and (
-            int(self.starts.min()) < 0
-            or int(self.lengths.min()) < 0
-            or int((self.starts + self.lengths).max()) > len(self.buf)
-        ):
-            raise ValueError("Payloads: a payload lies outside the buffer")
+        if second is None:
+            self.second = self.buf
+            self.in_second = np.zeros(n, dtype=np.uint8)
+        else:
+            self.second = np.frombuffer(second, dtype=np.uint8)
+            self.in_second = np.ascontiguousarray(in_second, dtype=np.uint8)
+            if self.in_second.shape != (n,):
+                raise ValueError("Payloads: say for each payload which buffer holds it")
+        if n:
+            ends = self.starts + self.lengths
+            size = np.where(self.in_second != 0, len(self.second), len(self.buf))
+            if int(self.starts.min()) < 0 or int(self.lengths.min()) < 0 or (ends > size).any():
+                raise ValueError("Payloads: a payload lies outside its buffer")
 
     @classmethod
     def of(cls, datas: Sequence[bytes]) -> Payloads:
@@ -261,12 +276,12 @@ class Payloads:
 def _assemble_py(heads: Any, p: Payloads, a: int, b: int, out: Any, pos: int) -> int:
     """rig.chunkjit.assemble without numba: the same bytes, by bytes.join."""
     hb = memoryview(heads).cast("B")
-    mv = p.buf.data
+    bufs = (p.buf.data, p.second.data)
     width = heads.shape[1]
     parts: list[Any] = [b""] * (2 * (b - a))
     parts[0::2] = [hb[i * width : (i + 1) * width] for i in range(a, b)]
-    starts, lengths = p.starts[a:b].tolist(), p.lengths[a:b].tolist()
-    parts[1::2] = [mv[s : s + n] for s, n in zip(starts, lengths, strict=True)]
+    which, starts, lengths = (x[a:b].tolist() for x in (p.in_second, p.starts, p.lengths))
+    parts[1::2] = [bufs[k][s : s + n] for k, s, n in zip(which, starts, lengths, strict=True)]
     joined = b"".join(parts)
     out[pos : pos + len(joined)] = np.frombuffer(joined, dtype=np.uint8)
     return pos + len(joined)
@@ -277,9 +292,9 @@ def _assembler() -> Any:
     try:
         from rig.chunkjit import assemble
     except ImportError:  # no numba: the same bytes, slower
-        return lambda heads, p, a, b, out, pos: _assemble_py(heads, p, a, b, out, pos)
+        return _assemble_py
     return lambda heads, p, a, b, out, pos: assemble(
-        heads, p.buf, p.starts, p.lengths, a, b, out, pos
+        heads, p.buf, p.second, p.in_second, p.starts, p.lengths, a, b, out, pos
     )
 
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import gc
 import math
-from itertools import repeat
+from itertools import accumulate, repeat
 from pathlib import Path
 from typing import Any
 
@@ -81,8 +81,8 @@ _RAD_TO_DEG = 180.0 / math.pi  # math.degrees multiplies by this
 
 
 class _Out:
-    """The messages of one topic: encoded payloads (``pieces``: payloads, or buffers of several
-    back to back, with each payload's length in ``lengths``), log times and order keys."""
+    """The messages of one topic: encoded payloads (and their lengths), log times and order
+    keys."""
 
     def __init__(self) -> None:
         self.pieces: list[Any] = []
@@ -96,22 +96,17 @@ class _Out:
         self.t_ns.append(np.asarray(t_ns, dtype=np.int64))
         self.keys.append(np.asarray(keys, dtype=np.int64))
 
-    def add_packed(self, buf: Any, lengths: Any, t_ns: Any, keys: Any) -> None:
-        """Payloads back to back in ``buf``."""
-        self.pieces.append(buf)
-        self.lengths.append(np.asarray(lengths, dtype=np.int64))
-        self.t_ns.append(np.asarray(t_ns, dtype=np.int64))
-        self.keys.append(np.asarray(keys, dtype=np.int64))
-
     def __len__(self) -> int:
         return sum(len(x) for x in self.lengths)
 
-    def payloads(self) -> list[bytes]:
-        """Each payload, as bytes (for tests)."""
-        buf = b"".join(self.pieces)
-        lengths = np.concatenate(self.lengths) if self.lengths else np.zeros(0, np.int64)
-        ends = np.cumsum(lengths).tolist()
-        return [buf[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
+
+class _Packed:
+    """Messages of several topics whose payloads lie in one buffer (the forked builder's
+    file): per topic, the payloads' offsets in ``buf`` and lengths, log times and keys."""
+
+    def __init__(self, buf: Any) -> None:
+        self.buf = buf
+        self.topics: dict[str, tuple[Any, Any, Any, Any]] = {}
 
 
 def _encode_all(cls: type[Any], columns: list[Any]) -> list[bytes]:
@@ -284,10 +279,10 @@ class _Builder:
         self.run, self.cfg, self.lo, self.hi = run, cfg, lo, hi
         self._child = Forked(lambda: _pack(build_messages(run, cfg, _CHILD_TOPICS, lo, hi)))
 
-    def result(self) -> dict[str, _Out]:
+    def result(self) -> _Packed | dict[str, _Out]:
         got = self._child.result(_unpack)
         if got is None:  # no child, or it failed: build them here
-            got = build_messages(self.run, self.cfg, _CHILD_TOPICS, self.lo, self.hi)
+            return build_messages(self.run, self.cfg, _CHILD_TOPICS, self.lo, self.hi)
         return got
 
     def close(self) -> None:
@@ -315,9 +310,9 @@ def _pack(got: dict[str, _Out]) -> bytes:
     return b"".join(parts)
 
 
-def _unpack(view: memoryview) -> dict[str, _Out] | None:
+def _unpack(view: memoryview) -> _Packed | None:
     """The inverse of :func:`_pack` (the payloads stay in ``view``); None if incomplete."""
-    got: dict[str, _Out] = {}
+    got = _Packed(view)
     pos = 0
     for topic in _CHILD_TOPICS:
         if pos + 8 > len(view):
@@ -333,9 +328,8 @@ def _unpack(view: memoryview) -> dict[str, _Out] | None:
         total = int(lengths.sum())
         if (lengths < 0).any() or pos + total > len(view):
             return None
-        o = _Out()
-        o.add_packed(view[pos : pos + total], lengths.copy(), t.copy(), k.copy())
-        got[topic] = o
+        starts = pos + np.cumsum(lengths) - lengths
+        got.topics[topic] = (starts, lengths.copy(), t.copy(), k.copy())
         pos += total
     return got if pos == len(view) else None
 
@@ -489,23 +483,36 @@ def _stats(run: KernelRun, dst: _Out, lo: int, hi: int) -> None:
         return
     window = loop.stats.window
     a = max(0, lo - window)  # the periods of the first message's window start here
-    periods = np.diff(run.t_ns[a:hi]).tolist()  # Python ints: sums of squares stay exact
+    per = np.diff(run.t_ns[a:hi])
+    periods = per.tolist()  # Python ints: sums of squares stay exact
+    # Each window's sums from prefix sums (exact, Python ints), its max by one reduceat over
+    # (start, end) pairs (an end is the next pair's start or past it: the odd results).
+    s1 = list(accumulate(periods, initial=0))
+    s2 = list(accumulate((x * x for x in periods), initial=0))
+    w_lo = np.maximum(0, at - window) - a
+    w_hi = at - a
+    full = w_hi > w_lo
+    w_max: list[Any] = [None] * len(at)
+    if full.any():
+        pairs = np.stack((w_lo[full], w_hi[full]), axis=1).reshape(-1)
+        maxima = np.maximum.reduceat(np.append(per, 0), pairs)[0::2].tolist()
+        for i, v in zip(np.flatnonzero(full).tolist(), maxima, strict=True):
+            w_max[i] = v
     if run.missed is None:  # the whole log's, once
         seqs = np.array([d.seq for d in run.imu], dtype=np.int64)
         gaps = seqs[1:] - seqs[:-1] - 1
         run.missed = np.concatenate(([0], np.cumsum(np.where(gaps > 0, gaps, 0))))
     missed = run.missed
     datas = []
-    for j in at.tolist():
-        w = periods[max(0, j - window) - a : j - a]
+    for i, (j, u, v) in enumerate(zip(at.tolist(), w_lo.tolist(), w_hi.tolist(), strict=True)):
         msg = stats_message(
             float(run.t_s[j]),
             ticks=j + 1,
             window=min(j + 1, window),
-            n_periods=len(w),
-            period_sum_ns=sum(w),
-            period_sq_ns2=sum(x * x for x in w),
-            period_max_ns=max(w) if w else None,
+            n_periods=v - u,
+            period_sum_ns=s1[v] - s1[u],
+            period_sq_ns2=s2[v] - s2[u],
+            period_max_ns=w_max[i],
             latency_p50_ns=0,
             latency_max_ns=0,
             compute_max_ns=0,
@@ -562,32 +569,66 @@ def write_log(run: KernelRun, cfg: RigConfig, path: Path) -> None:
             gc.enable()
 
 
+class _Columns:
+    """Per message of a block: its kind, where its payload is (which buffer, offset, length),
+    its log time and order key; gathered a topic at a time."""
+
+    def __init__(self) -> None:
+        self.kinds: list[Any] = []
+        self.src: list[Any] = []
+        self.starts: list[Any] = []
+        self.lengths: list[Any] = []
+        self.times: list[Any] = []
+        self.keys: list[Any] = []
+
+    def add(self, topic: str, src: int, starts: Any, lengths: Any, t_ns: Any, keys: Any) -> None:
+        n = len(lengths)
+        self.kinds.append(np.full(n, _KIND[topic], dtype=np.int64))
+        self.src.append(np.full(n, src, dtype=np.uint8))
+        self.starts.append(starts)
+        self.lengths.append(lengths)
+        self.times.append(t_ns)
+        self.keys.append(keys)
+
+    def joined(self, got: dict[str, _Out], src: int) -> bytes:
+        """The payloads of ``got`` in one buffer (buffer ``src``), their columns added."""
+        pieces: list[Any] = []
+        end = 0
+        for topic, o in got.items():
+            if not len(o):
+                continue
+            pieces.extend(o.pieces)
+            size = _cat(o.lengths)
+            self.add(topic, src, end + np.cumsum(size) - size, size, _cat(o.t_ns), _cat(o.keys))
+            end += int(size.sum())
+        return b"".join(pieces)
+
+
 def _block(run: KernelRun, cfg: RigConfig, lo: int, hi: int) -> tuple[Any, Payloads, Any]:
     """Ticks lo to hi - 1's messages in log order: (kind of each, payloads, log times)."""
     child = _Builder(run, cfg, lo, hi)
+    cols = _Columns()
     try:
         others = tuple(t for t in _KIND if t not in _CHILD_TOPICS)
-        got = build_messages(run, cfg, others, lo, hi)
-        got.update(child.result())
+        buf = cols.joined(build_messages(run, cfg, others, lo, hi), 0)  # while the child works
+        theirs = child.result()
     finally:
         child.close()
-    pieces: list[Any] = []
-    kinds, lengths, times, keys = [], [], [], []
-    for topic, o in got.items():
-        n = len(o)
-        if not n:
-            continue
-        pieces.extend(o.pieces)
-        kinds.append(np.full(n, _KIND[topic], dtype=np.int64))
-        lengths.extend(o.lengths)
-        times.extend(o.t_ns)
-        keys.extend(o.keys)
-    key = _cat(keys)
-    order = np.argsort(key, kind="stable")
-    size = _cat(lengths)
-    starts = np.cumsum(size) - size
-    payloads = Payloads(b"".join(pieces), starts[order], size[order])
-    return _cat(kinds)[order], payloads, _cat(times)[order]
+    if isinstance(theirs, _Packed):  # the child's payloads stay in its mapped file
+        second = theirs.buf
+        for topic, (at, size, t, k) in theirs.topics.items():
+            cols.add(topic, 1, at, size, t, k)
+    else:  # built here
+        second = cols.joined(theirs, 1)
+    order = np.argsort(_cat(cols.keys), kind="stable")
+    payloads = Payloads(
+        buf,
+        _cat(cols.starts)[order],
+        _cat(cols.lengths)[order],
+        second=second,
+        in_second=_cat(cols.src)[order] != 0,
+    )
+    return _cat(cols.kinds)[order], payloads, _cat(cols.times)[order]
 
 
 __all__ = ["build_messages", "write_log"]

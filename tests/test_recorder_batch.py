@@ -96,22 +96,30 @@ def test_batches_write_the_same_file(tmp_path_factory: Any, case: Any) -> None:
 
 
 def _scattered(datas: list[bytes], rng: np.random.Generator) -> Payloads:
-    """``datas`` as Payloads in one buffer, stored in a shuffled order with gaps between."""
-    order = rng.permutation(len(datas))
-    buf = bytearray(b"#")
+    """``datas`` as Payloads in two buffers (each payload in one chosen at random), stored in
+    a shuffled order with gaps between."""
+    bufs = [bytearray(b"#"), bytearray(b"%%%")]
+    which = rng.integers(0, 2, len(datas))
     starts = np.zeros(len(datas), dtype=np.int64)
-    for i in order.tolist():
+    for i in rng.permutation(len(datas)).tolist():
+        buf = bufs[which[i]]
         starts[i] = len(buf)
         buf += datas[i] + b"##"
-    return Payloads(bytes(buf), starts, [len(d) for d in datas])
+    return Payloads(
+        bytes(bufs[0]),
+        starts,
+        [len(d) for d in datas],
+        second=bytes(bufs[1]),
+        in_second=which,
+    )
 
 
 @settings(max_examples=60, deadline=None)
 @given(_case(), st.integers(0, 2**32 - 1), st.booleans())
-def test_payloads_in_one_buffer_write_the_same_file(
+def test_payloads_in_buffers_write_the_same_file(
     tmp_path_factory: Any, case: Any, seed: int, python: bool
 ) -> None:
-    """Payloads scattered in one buffer, assembled by numba's kernel or by Python's join, give
+    """Payloads scattered in two buffers, assembled by numba's kernel or by Python's join, give
     the file that message-by-message writing gives."""
     chunk, msgs, cuts, _singles = case
     rng = np.random.default_rng(seed)
@@ -142,8 +150,12 @@ def _python_assembler() -> Any:
 
 
 def test_payloads_refuse_what_lies_outside_their_buffer() -> None:
-    with pytest.raises(ValueError, match="outside the buffer"):
+    with pytest.raises(ValueError, match="outside its buffer"):
         Payloads(b"abc", [1], [3])
+    with pytest.raises(ValueError, match="outside its buffer"):
+        Payloads(b"abcdef", [1], [3], second=b"ab", in_second=[1])
+    with pytest.raises(ValueError, match="which buffer"):
+        Payloads(b"abc", [0], [1], second=b"ab", in_second=[1, 0])
     with pytest.raises(ValueError, match="one start and one length"):
         Payloads(b"abc", [0, 1], [1])
 

@@ -86,6 +86,34 @@ async def test_new_log_equals_the_python_reruns(rough: Path, tmp_path: Path, var
         assert any(b"silent" in e for e in events) and any(b"back" in e for e in events)
 
 
+@pytest.mark.parametrize("how", ["no fork", "the child fails"])
+async def test_without_the_forked_builder(
+    rough: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, how: str
+) -> None:
+    """The control and wind messages are built in a forked child; without fork, or when the
+    child fails, this process builds them, and the log is the same."""
+    import os
+
+    import rig.rerun_log
+
+    ref = await rerun(rough, tmp_path / "ref.mcap", compiled=False)
+    if how == "no fork":
+
+        def no_fork() -> int:
+            raise OSError("no fork here")
+
+        monkeypatch.setattr(os, "fork", no_fork)  # rig.forked forks
+    else:
+
+        def broken(got: Any) -> bytes:
+            raise RuntimeError("the child's build failed")
+
+        monkeypatch.setattr(rig.rerun_log, "_pack", broken)  # in the child: it exits 1
+    got = await rerun(rough, tmp_path / "new.mcap")
+    assert got.engine == "compiled"
+    _same_log(tmp_path / "ref.mcap", tmp_path / "new.mcap")
+
+
 async def test_commands_mid_run_and_calibration(commanded: Path, tmp_path: Path) -> None:  # noqa: F811
     ref = await rerun(commanded, tmp_path / "ref.mcap", compiled=False)
     got = await rerun(commanded, tmp_path / "new.mcap")
