@@ -110,7 +110,7 @@ async def test_without_the_forked_builder(
 
         monkeypatch.setattr(rig.rerun_log, "_pack", broken)  # in the child: it exits 1
     got = await rerun(rough, tmp_path / "new.mcap")
-    assert got.engine == "compiled"
+    assert (ref.engine, got.engine) == ("python", "compiled")
     _same_log(tmp_path / "ref.mcap", tmp_path / "new.mcap")
 
 
