@@ -190,6 +190,11 @@ class ImuDriver(Device):
     def latest(self) -> ImuSample | None:
         return self._latest
 
+    def sample_waiting(self) -> bool:
+        """True while a received sample waits for :meth:`read` (the next tick's). Drivers
+        that receive between reads say so; the default knows of none."""
+        return False
+
     @abc.abstractmethod
     async def _read_internal(self) -> ImuSample: ...
 

@@ -162,10 +162,12 @@ class LiveRunner:
         gc.set_threshold(50_000, 50, 100)
         error: BaseException | None = None
         # CAN frames are received and decoded as they arrive, between ticks (one reader per
-        # descriptor: the probes and the ESCs may share a bus).
+        # descriptor: the probes and the ESCs may share a bus), but never ahead of a tick whose
+        # IMU sample is in.
         readers = loop.readable_fds()
+        receiving = _Receivers(aloop, loop.imu.sample_waiting)
         for fd, calls in readers.items():
-            aloop.add_reader(fd, _call_all, calls)
+            aloop.add_reader(fd, receiving.on_readable, calls)
         try:
             while not self._stop.is_set():
                 if time.monotonic() - wall0 >= max_duration_s:
@@ -207,6 +209,7 @@ class LiveRunner:
             sup.failsafe(self._now_s(), f"unhandled error: {type(err).__name__}: {err}")
             self.request_stop(f"error: {type(err).__name__}")
         finally:
+            receiving.active = False
             for fd in readers:
                 aloop.remove_reader(fd)
             loop.escs.stop()
@@ -228,9 +231,33 @@ class LiveRunner:
         return res
 
 
-def _call_all(calls: list[Callable[[], object]]) -> None:
-    for call in calls:
-        call()
+class _Receivers:
+    """The CAN readers' callback. A reader that becomes ready in the same loop iteration as
+    an IMU sample would otherwise decode its frames (a burst of four probe or ESC transfers,
+    up to a few hundred µs) between the sample's arrival and its tick, inside the tick's
+    latency. While a sample waits, the decoding is queued behind the tick instead: the tick's
+    task was woken first, so it runs (and commands the ESCs) before the frames are decoded,
+    which then reach the next tick."""
+
+    def __init__(self, aloop: asyncio.AbstractEventLoop, imu_waiting: Callable[[], bool]) -> None:
+        self.aloop = aloop
+        self.imu_waiting = imu_waiting
+        self.active = True
+        self.deferred = 0
+        """Times a reader waited for a tick (for tests and diagnostics)."""
+
+    def on_readable(self, calls: list[Callable[[], object]]) -> None:
+        if self.imu_waiting():
+            self.deferred += 1
+            self.aloop.call_soon(self._receive, calls)
+            return
+        self._receive(calls)
+
+    def _receive(self, calls: list[Callable[[], object]]) -> None:
+        if not self.active:  # the run ended while this waited: the devices are closing
+            return
+        for call in calls:
+            call()
 
 
 __all__ = ["LiveResult", "LiveRunner"]

@@ -104,3 +104,70 @@ async def test_virtual_bus_drivers_have_no_descriptor() -> None:
         assert probes.readable_fds() == []  # python-can's virtual bus: polled in the tick
     finally:
         await probes.close()
+
+
+async def test_can_decoding_waits_behind_a_tick_whose_imu_sample_is_in() -> None:
+    """A CAN reader that becomes ready while an IMU sample waits for its tick decodes after
+    the tick (which was woken first), not between the sample and its command; otherwise at
+    once. After the run has ended, a reader that was waiting does nothing."""
+    from rig.live import _Receivers
+
+    aloop = asyncio.get_running_loop()
+    order: list[str] = []
+    waiting = [False]
+    rx = _Receivers(aloop, lambda: waiting[0])
+    rx.on_readable([lambda: order.append("decode now")])
+    assert order == ["decode now"] and rx.deferred == 0
+
+    # The IMU sample is in and its tick's task has been woken (scheduled) already.
+    waiting[0] = True
+    tick = aloop.create_future()
+    tick.add_done_callback(lambda _f: order.append("tick"))
+    aloop.call_soon(tick.set_result, None)
+    await asyncio.sleep(0)  # the tick's wake-up is now queued
+    rx.on_readable([lambda: order.append("decode after")])
+    assert rx.deferred == 1 and order == ["decode now"]
+    await asyncio.sleep(0.01)
+    assert order == ["decode now", "tick", "decode after"]
+
+    rx.on_readable([lambda: order.append("too late")])
+    rx.active = False
+    await asyncio.sleep(0.01)
+    assert order == ["decode now", "tick", "decode after"]
+
+
+def test_the_vectornav_driver_says_when_a_sample_waits() -> None:
+    import os
+
+    from drivers.vectornav.driver import VectorNavImu
+    from drivers.vectornav.protocol import MASK_USUAL, encode_common
+
+    frame = encode_common(
+        {
+            "time_startup_ns": 1_000_000,
+            "quaternion_xyzw": (0.0, 0.0, 0.0, 1.0),
+            "angular_rate_rad_s": (0.01, -0.02, 0.03),
+            "accel_m_s2": (0.0, 0.0, -9.81),
+            "imu_accel_m_s2": (0.0, 0.0, -9.81),
+            "imu_gyro_rad_s": (0.01, -0.02, 0.03),
+        },
+        MASK_USUAL,
+    )
+    imu = VectorNavImu("imu", ManualClock(0), VectorNavImu.Config(port="/dev/null"))
+    r, w = os.pipe()
+    try:
+        os.set_blocking(r, False)
+        imu._fd = r
+        assert not imu.sample_waiting()
+        os.write(w, frame[:10])
+        imu._on_readable()  # part of a frame: nothing yet
+        assert not imu.sample_waiting()
+        os.write(w, frame[10:])
+        imu._on_readable()
+        assert imu.sample_waiting()
+        imu._queue.popleft()  # what read() does
+        assert not imu.sample_waiting()
+    finally:
+        imu._fd = None
+        os.close(r)
+        os.close(w)

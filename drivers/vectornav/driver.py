@@ -551,6 +551,9 @@ class VectorNavImu(ImuDriver):
 
     # --- read ---------------------------------------------------------------------------
 
+    def sample_waiting(self) -> bool:
+        return bool(self._queue)
+
     async def _read_internal(self) -> ImuSample:
         q = self._queue
         if q:
