@@ -243,7 +243,7 @@ class Payloads:
         second: Any = None,
         in_second: Any = None,
     ) -> None:
-        self.buf = np.frombuffer(buf, dtype=np.uint8)
+        self.buf = _read_only(buf)
         self.starts = np.ascontiguousarray(starts, dtype=np.int64)
         self.lengths = np.ascontiguousarray(lengths, dtype=np.int64)
         n = len(self.starts)
@@ -253,7 +253,7 @@ class Payloads:
             self.second = self.buf
             self.in_second = np.zeros(n, dtype=np.uint8)
         else:
-            self.second = np.frombuffer(second, dtype=np.uint8)
+            self.second = _read_only(second)
             self.in_second = np.ascontiguousarray(in_second, dtype=np.uint8)
             if self.in_second.shape != (n,):
                 raise ValueError("Payloads: say for each payload which buffer holds it")
@@ -271,6 +271,14 @@ class Payloads:
 
     def __len__(self) -> int:
         return len(self.starts)
+
+
+def _read_only(buf: Any) -> Any:
+    """``buf`` as a read-only uint8 array (the assembly kernel takes read-only buffers: bytes
+    and mapped files are, a bytearray is made so)."""
+    a = np.frombuffer(buf, dtype=np.uint8)
+    a.flags.writeable = False
+    return a
 
 
 def _assemble_py(heads: Any, p: Payloads, a: int, b: int, out: Any, pos: int) -> int:

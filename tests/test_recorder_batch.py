@@ -109,7 +109,7 @@ def _scattered(datas: list[bytes], rng: np.random.Generator) -> Payloads:
         bytes(bufs[0]),
         starts,
         [len(d) for d in datas],
-        second=bytes(bufs[1]),
+        second=bufs[1],  # a bytearray: writable buffers are taken too
         in_second=which,
     )
 
