@@ -274,8 +274,8 @@ class Payloads:
 
 
 def _read_only(buf: Any) -> Any:
-    """``buf`` as a read-only uint8 array (the assembly kernel takes read-only buffers: bytes
-    and mapped files are, a bytearray is made so)."""
+    """``buf`` as a read-only uint8 array, whatever it was (bytes, a mapped file, a bytearray):
+    the recorder only reads payloads."""
     a = np.frombuffer(buf, dtype=np.uint8)
     a.flags.writeable = False
     return a
