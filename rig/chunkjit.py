@@ -10,6 +10,8 @@ ImportError and the recorder joins the pieces in Python, with the same bytes.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import numpy.typing as npt
 from numba import njit
@@ -53,23 +55,11 @@ def _assemble(
     return pos
 
 
-def assemble(
-    heads: U8,
-    buf: U8,
-    second: U8,
-    in_second: U8,
-    starts: I64,
-    lengths: I64,
-    a: int,
-    b: int,
-    out: U8,
-    pos: int,
-) -> int:
-    """Write the records of messages ``a`` to ``b - 1`` into ``out`` from ``pos``: row i of
-    ``heads``, then payload i (``lengths[i]`` bytes from ``starts[i]`` of ``second`` where
-    ``in_second[i]``, else of ``buf``); return the end position."""
-    end: int = _assemble(heads, buf, second, in_second, starts, lengths, a, b, out, pos)
-    return end
+assemble: Callable[..., int] = _assemble
+"""``assemble(heads, buf, second, in_second, starts, lengths, a, b, out, pos)``: write the
+records of messages ``a`` to ``b - 1`` into ``out`` from ``pos`` (row i of ``heads``, then
+payload i: ``lengths[i]`` bytes from ``starts[i]`` of ``second`` where ``in_second[i]``, else
+of ``buf``); return the end position."""
 
 
 __all__ = ["assemble"]

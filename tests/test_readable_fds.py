@@ -140,19 +140,12 @@ def test_the_vectornav_driver_says_when_a_sample_waits() -> None:
     import os
 
     from drivers.vectornav.driver import VectorNavImu
-    from drivers.vectornav.protocol import MASK_USUAL, encode_common
+    from drivers.vectornav.protocol import encode_common
 
-    frame = encode_common(
-        {
-            "time_startup_ns": 1_000_000,
-            "quaternion_xyzw": (0.0, 0.0, 0.0, 1.0),
-            "angular_rate_rad_s": (0.01, -0.02, 0.03),
-            "accel_m_s2": (0.0, 0.0, -9.81),
-            "imu_accel_m_s2": (0.0, 0.0, -9.81),
-            "imu_gyro_rad_s": (0.01, -0.02, 0.03),
-        },
-        MASK_USUAL,
-    )
+    # Quaternion, AngularRate and Accel: what a sample needs.
+    quat_rate_accel = (1 << 4) | (1 << 5) | (1 << 8)
+    fields = {"quaternion_xyzw": (0, 0, 0, 1), "angular_rate_rad_s": (0, 0, 0)}
+    frame = encode_common({**fields, "accel_m_s2": (0, 0, -9.81)}, quat_rate_accel)
     imu = VectorNavImu("imu", ManualClock(0), VectorNavImu.Config(port="/dev/null"))
     r, w = os.pipe()
     try:
