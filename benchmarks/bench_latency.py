@@ -12,6 +12,7 @@ FLOWRIG_BENCH_LATENCY_S sets the length of each run (default 60 s; the target is
 
 from __future__ import annotations
 
+import base64
 import itertools
 import os
 import subprocess
@@ -72,6 +73,17 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
     dev = [d["device_time_ns"] for d in imu if d["device_time_ns"] >= 0]
     lost = sum(max(0, round((b - a) / period_ns) - 1) for a, b in itertools.pairwise(dev))
     missed = f"{lost} (of which {skipped} decoded, not ticked on)"
+    # Reads of the VN-100 port that completed two or more frames: the earlier frame is stamped
+    # back to when it was due (ImuFrameDecoder), so its latency is a period longer. These
+    # make the tail on this machine (docs/architecture.md).
+    frame = _usual_frame_bytes()
+    reads = [
+        len(base64.b64decode(m.data["data"]))  # bytes travel base64 in the JSON
+        for m in iter_messages(log, ["raw_imu"])
+        if m.data["t_s"] >= 0.0
+    ]
+    multi = sum(n >= 2 * frame for n in reads)
+    bursts = f"{100.0 * multi / len(reads):.2f} %" if reads else "n/a (raw frames not logged)"
     if not lat:
         return f"latency {label}: no controlled ticks ({p.stderr.strip()[-200:]})"
     target = 1000.0 if busy else 300.0
@@ -80,8 +92,17 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
     return (
         f"latency {label} {len(lat):7d} ticks  p50 {p50:7.0f} us  p99 {p99:7.0f} us"
         f"  max {max(lat):8.0f} us  (p99 target {target:.0f} us, ratio {p99 / target:.2f})"
-        f"  missed IMU samples {missed}  {end}"
+        f"  missed IMU samples {missed}  reads of 2+ frames {bursts}  {end}"
     )
+
+
+def _usual_frame_bytes() -> int:
+    """The length of one VN-100 frame of the fields the driver configures."""
+    from drivers.vectornav.protocol import MASK_USUAL, common_frame_length
+
+    n = common_frame_length(MASK_USUAL)
+    assert n is not None
+    return n
 
 
 def run() -> list[str]:
