@@ -153,6 +153,10 @@ def build_messages(
     seg = run.segment[lo:hi]
     cps = np.array(run.cps)
 
+    def vec(at: int, k: int = 3) -> list[Any]:
+        """Each tick's ``k`` values from OUT_* index ``at`` on."""
+        return _rows(out[:, at : at + k])
+
     if "imu" in want:
         got["imu"].add(
             _encode_all(
@@ -177,7 +181,7 @@ def build_messages(
         omega: list[Any] = [d.omega_B_rad_s for d in imu]
         if has_gb.any():
             tick_gb = has_gb[seg]
-            computed = _rows(out[:, cc.OUT_OMEGA : cc.OUT_OMEGA + 3])
+            computed = vec(cc.OUT_OMEGA)
             for j in np.flatnonzero(tick_gb).tolist():
                 omega[j] = tuple(computed[j])
         got["state"].add(
@@ -189,8 +193,8 @@ def build_messages(
                     quats,
                     omega,
                     run.q_d[lo:hi],
-                    _rows(out[:, cc.OUT_E_R : cc.OUT_E_R + 3]),
-                    _rows(out[:, cc.OUT_E_OMEGA : cc.OUT_E_OMEGA + 3]),
+                    vec(cc.OUT_E_R),
+                    vec(cc.OUT_E_OMEGA),
                     out[:, cc.OUT_PSI].tolist(),
                     (out[:, cc.OUT_THETA] * _RAD_TO_DEG).tolist(),
                     run.modes[lo:hi],
@@ -210,16 +214,16 @@ def build_messages(
                 [
                     t_s,
                     seq,
-                    _rows(out[:, cc.OUT_THRUST : cc.OUT_THRUST + 4]),
-                    _rows(out[:, cc.OUT_DEMAND : cc.OUT_DEMAND + 4]),
+                    vec(cc.OUT_THRUST, 4),
+                    vec(cc.OUT_DEMAND, 4),
                     _rows(out[:, cc.OUT_SATURATED : cc.OUT_SATURATED + 4] != 0.0),
-                    _rows(out[:, cc.OUT_V : cc.OUT_V + 3]),
-                    _rows(out[:, cc.OUT_V_APPLIED : cc.OUT_V_APPLIED + 3]),
-                    _rows(out[:, cc.OUT_DELTA : cc.OUT_DELTA + 3]),
-                    _rows(out[:, cc.OUT_U : cc.OUT_U + 3]),
+                    vec(cc.OUT_V),
+                    vec(cc.OUT_V_APPLIED),
+                    vec(cc.OUT_DELTA),
+                    vec(cc.OUT_U),
                     out[:, cc.OUT_LEMMA1].tolist(),
                     out[:, cc.OUT_PROP2].tolist(),
-                    _rows(out[:, cc.OUT_M_FF : cc.OUT_M_FF + 3]),
+                    vec(cc.OUT_M_FF),
                     [seg_mode[i] for i in seg.tolist()],
                     (out[:, cc.OUT_USE_FF] != 0.0).tolist(),
                     _rows(run.cmd[lo:hi]),
@@ -241,8 +245,8 @@ def build_messages(
                 [
                     t_s,
                     seq,
-                    _rows(out[:, cc.OUT_WIND : cc.OUT_WIND + 3]),
-                    _rows(out[:, cc.OUT_STD : cc.OUT_STD + 3]),
+                    vec(cc.OUT_WIND),
+                    vec(cc.OUT_STD),
                     status,
                     out[:, cc.OUT_N_USED].astype(np.int64).tolist(),
                     out[:, cc.OUT_N_REJECTED].astype(np.int64).tolist(),
@@ -551,9 +555,9 @@ def write_log(run: KernelRun, cfg: RigConfig, path: Path) -> None:
         try:
             for lo in range(0, m, BLOCK_TICKS):
                 hi = min(m, lo + BLOCK_TICKS)
-                kind_of, ordered, log_times = _block(run, cfg, lo, hi)
-                rec.write_batch(_KINDS, kind_of, ordered, log_times)
-                del ordered
+                kind_of, payloads, log_times = _block(run, cfg, lo, hi)
+                rec.write_batch(_KINDS, kind_of, payloads, log_times)
+                del payloads  # before the next block is built
         except OSError as err:
             rec.abort()
             raise LogError(f"{path}: cannot write the re-run's log: {err}") from err
