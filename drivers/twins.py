@@ -758,12 +758,13 @@ class WireTwins:
 
     # --- stepping --------------------------------------------------------------------------
 
-    def step(self) -> None:
-        """One plant step of every twin at ``clock.now_ns()``; see the module docstring."""
+    def step(self, at_ns: int | None = None) -> None:
+        """One plant step of every twin at ``at_ns`` (default ``clock.now_ns()``; the realtime
+        thread passes the step's due time); see the module docstring."""
         with self._lock:
             if self._closed:
                 raise RuntimeError("WireTwins is closed")
-            now = self.clock.now_ns()
+            now = self.clock.now_ns() if at_ns is None else at_ns
             if self._t0_ns is None:
                 self._t0_ns = now
             t0 = self._t0_ns
@@ -813,29 +814,39 @@ class WireTwins:
         self._rt_thread.start()
 
     def _run_realtime(self, period_ns: int, advance_world: bool) -> None:
+        # Each pass steps the twins at a due time and then advances the stand to the next one,
+        # so a frame's sample is ready when the frame falls due and goes out first thing. The
+        # twins' own work (CAN nodes, the plant) comes after it: a pass that takes longer than
+        # a period delays the next frame by the excess only, instead of making it wait behind
+        # the plant and go out together with the frame after it.
         clock, stop = self.clock, self._rt_stop
-        next_ns = last_ns = clock.now_ns()
+        due_ns = world_ns = clock.now_ns()
         while not stop.is_set():
             now = clock.now_ns()
-            if now < next_ns:
-                stop.wait(min(0.002, (next_ns - now) * 1e-9))
+            if now < due_ns:
+                stop.wait(min(0.002, (due_ns - now) * 1e-9))
                 continue
-            behind = (now - next_ns) // period_ns
-            if behind > MAX_CATCH_UP_TICKS:
+            if (now - due_ns) // period_ns > MAX_CATCH_UP_TICKS:
                 self.realtime_overruns += 1
-                next_ns = now
-            if advance_world:
-                remaining = now - last_ns
-                while remaining > 0:
-                    h = min(remaining, period_ns)
-                    self.world.advance(h * 1e-9)
-                    remaining -= h
-                last_ns = now
+                due_ns = now
+                if advance_world:
+                    self._advance_world(world_ns, now, period_ns)
+                    world_ns = now
             try:
-                self.step()
+                self.step(due_ns)
             except RuntimeError:
                 return  # closed under us
-            next_ns += period_ns
+            due_ns += period_ns
+            if advance_world:
+                self._advance_world(world_ns, due_ns, period_ns)
+                world_ns = due_ns
+
+    def _advance_world(self, from_ns: int, to_ns: int, period_ns: int) -> None:
+        remaining = to_ns - from_ns
+        while remaining > 0:
+            h = min(remaining, period_ns)
+            self.world.advance(h * 1e-9)
+            remaining -= h
 
     def stop(self, timeout_s: float = 2.0) -> None:
         """Stop the realtime thread (no-op if not running)."""

@@ -807,6 +807,59 @@ async def test_realtime_twins_stream_on_the_wall_clock() -> None:
         twins.close()
 
 
+class _SlowRecordingStand:
+    """A stand whose plant step takes most of a period, noting the stand time of each IMU read."""
+
+    def __init__(self, stand: Stand, step_s: float) -> None:
+        self._stand, self._step_s = stand, step_s
+        self.read_at_s: list[float] = []
+
+    def advance(self, dt: float) -> None:
+        time.sleep(self._step_s)
+        self._stand.advance(dt)
+
+    def imu_reading(self) -> Any:
+        self.read_at_s.append(self._stand.t_s)
+        return self._stand.imu_reading()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._stand, name)
+
+
+async def test_realtime_twins_build_each_frame_from_the_stand_at_its_due_time() -> None:
+    # The realtime thread advances the stand to the next frame's due time right after a step,
+    # so a frame falls due with its sample ready and the plant's work never sits between the
+    # two: the stand is at exactly k periods when frame k is built, however slow the plant.
+    from drivers.base import MonotonicClock
+
+    stand = Stand(
+        StandParams(),
+        sensors=SensorsConfig(ideal=True),
+        probes=tuple(ProbeModel.from_geometry(g) for g in GEOMETRY),
+        rotor_model="static",
+    )
+    world = _SlowRecordingStand(stand, step_s=0.0008)
+    clock = MonotonicClock()
+    twins = WireTwins(
+        imu_options=VectorNavImu.Config(), world=world, clock=clock, rng=np.random.default_rng(3)
+    )
+    imu = VectorNavImu("imu", clock, twins.imu_options)
+    try:
+        await imu.open()
+        twins.start_realtime()
+        samples = [await imu.read() for _ in range(80)]
+        twins.stop()
+        assert [s.seq for s in samples] == list(range(1, 81))
+        reads = np.array(world.read_at_s)
+        assert len(reads) >= 80
+        periods = reads / (DT_NS * 1e-9)
+        np.testing.assert_allclose(periods, np.round(periods), atol=1e-6)
+        assert np.all(np.diff(np.round(periods)) >= 1)  # one reading per frame, in order
+    finally:
+        await imu.close()
+        twins.close()
+
+
 # ------------------------------------------------------------------ more faults, from config
 
 
