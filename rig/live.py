@@ -12,7 +12,6 @@ motors are stopped on every way out.
 from __future__ import annotations
 
 import asyncio
-import gc
 import math
 import signal
 import time
@@ -152,14 +151,7 @@ class LiveRunner:
         timeout = sup.limits.imu_timeout_s
         check_sink: Callable[[], str | None] | None = getattr(loop.sink, "check", None)
         wall0 = time.monotonic()
-        # A full collection of the interpreter's startup objects can pause for milliseconds;
-        # freeze what exists now and make full collections rare (the tick's garbage is freed
-        # by reference counting; the collector still runs for cycles).
         loop.attach_raw_taps()  # the devices are open: record their bytes from the first one
-        gc_threshold = gc.get_threshold()
-        gc.collect()
-        gc.freeze()
-        gc.set_threshold(50_000, 50, 100)
         error: BaseException | None = None
         # CAN frames are received and decoded as they arrive, between ticks (one reader per
         # descriptor: the probes and the ESCs may share a bus), but never ahead of a tick whose
@@ -217,8 +209,6 @@ class LiveRunner:
             self._push_status(force=True)
             for sig in installed:
                 aloop.remove_signal_handler(sig)
-            gc.set_threshold(*gc_threshold)
-            gc.unfreeze()
         res = LiveResult(
             ticks=self.ticks,
             wall_s=time.monotonic() - wall0,

@@ -16,7 +16,10 @@ second for ordinary processes (``/proc/sys/kernel/sched_rt_runtime_us``).
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import os
+from collections.abc import Iterator
 
 from drivers.errors import RigError
 
@@ -74,3 +77,25 @@ def current_policy() -> tuple[str, int]:
 
 
 __all__ = ["SchedulingError", "apply_realtime_priority", "current_policy", "ordinary_scheduling"]
+
+
+@contextlib.contextmanager
+def quiet_collector() -> Iterator[None]:
+    """Keep the garbage collector's pauses out of a process that keeps time, while inside.
+
+    A full collection of the interpreter's startup objects (numba, scipy, zenoh) takes tens of
+    milliseconds (42 ms measured in a dry run's control process), so it happens once, here, and
+    what exists now is frozen out of later collections; full collections are then rare (the
+    ticks' garbage is freed by reference counting; the collector still runs for cycles).
+    Enter it before the devices are opened: an IMU streams from the moment its port opens, and
+    frames that arrive during the collection wait for the first tick and reach it late.
+    """
+    threshold = gc.get_threshold()
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(50_000, 50, 100)
+    try:
+        yield
+    finally:
+        gc.set_threshold(*threshold)
+        gc.unfreeze()

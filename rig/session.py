@@ -43,7 +43,7 @@ from rig.faults import FaultInjector
 from rig.iosink import SinkError
 from rig.live import LiveResult, LiveRunner
 from rig.preflight import preflight
-from rig.rt import apply_realtime_priority
+from rig.rt import apply_realtime_priority, quiet_collector
 from rig.runtime import Loop, build_devices
 from rig.supervisor import Mode
 
@@ -95,44 +95,40 @@ def twin_main(config: str | None) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the rig process decides when we stop
-    import gc
-
-    gc.collect()
-    gc.freeze()  # no multi-millisecond full collections while the twins keep time
-    gc.set_threshold(50_000, 50, 100)
     try:
-        twins.start_realtime(cfg.loop.rate_hz, advance_world=True)
-        print(
-            json.dumps({"imu_port": twins.imu_options.port, "can_channel": twins.slcan_path}),
-            flush=True,
-        )
+        with quiet_collector():  # no long collections while the twins keep time
+            twins.start_realtime(cfg.loop.rate_hz, advance_world=True)
+            print(
+                json.dumps({"imu_port": twins.imu_options.port, "can_channel": twins.slcan_path}),
+                flush=True,
+            )
 
-        injector = FaultInjector(twins, [p.name for p in cfg.probe], world)
+            injector = FaultInjector(twins, [p.name for p in cfg.probe], world)
 
-        def read_stdin() -> None:
-            # One command per line from the rig process: release, or fault / gust with JSON.
-            for line in sys.stdin:
-                word, _, arg = line.strip().partition(" ")
-                try:
-                    if word == "release":
-                        world.release_requested = True
-                    elif word == "fault":
-                        f = json.loads(arg)
-                        t = max(0.0, world.t_s - world.t_release_s)
-                        injector.apply(t, f["device"], f["kind"], f["value"], f["duration_s"])
-                    elif word == "gust":
-                        g = json.loads(arg)
-                        t = max(0.0, world.t_s - world.t_release_s)
-                        world.add_gust(
-                            t, g["amplitude_m_s"], g["duration_s"], tuple(g["direction_W"])
-                        )
-                except (ValueError, KeyError, RigError) as err:
-                    print(f"rig twin: ignored {word}: {err}", file=sys.stderr, flush=True)
-            stop.set()
+            def read_stdin() -> None:
+                # One command per line from the rig process: release, or fault / gust with JSON.
+                for line in sys.stdin:
+                    word, _, arg = line.strip().partition(" ")
+                    try:
+                        if word == "release":
+                            world.release_requested = True
+                        elif word == "fault":
+                            f = json.loads(arg)
+                            t = max(0.0, world.t_s - world.t_release_s)
+                            injector.apply(t, f["device"], f["kind"], f["value"], f["duration_s"])
+                        elif word == "gust":
+                            g = json.loads(arg)
+                            t = max(0.0, world.t_s - world.t_release_s)
+                            world.add_gust(
+                                t, g["amplitude_m_s"], g["duration_s"], tuple(g["direction_W"])
+                            )
+                    except (ValueError, KeyError, RigError) as err:
+                        print(f"rig twin: ignored {word}: {err}", file=sys.stderr, flush=True)
+                stop.set()
 
-        threading.Thread(target=read_stdin, daemon=True).start()
-        while not stop.wait(0.2):
-            pass
+            threading.Thread(target=read_stdin, daemon=True).start()
+            while not stop.wait(0.2):
+                pass
     finally:
         twins.close()
     return 0
@@ -341,8 +337,9 @@ class Session:
         """Run to the end; :class:`~rig.iosink.SinkError` if the recorder failed (the run
         then ended early, in FAILSAFE, and the message says when the log stopped)."""
         try:
-            async with self.imu, self.probes, self.escs:
-                return await runner.run(max_duration_s=max_duration_s)
+            with quiet_collector():  # before the IMU opens: it streams from then on
+                async with self.imu, self.probes, self.escs:
+                    return await runner.run(max_duration_s=max_duration_s)
         finally:
             if self.sink is not None:
                 try:

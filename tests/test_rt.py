@@ -65,3 +65,18 @@ def test_out_of_range_priorities_are_config_errors() -> None:
         from_dict({"loop": {"realtime_priority": 1.5}})
     with pytest.raises(SchedulingError, match=r"must be within 1\.\.99"):
         apply_realtime_priority(100, "test")
+
+
+def test_quiet_collector_collects_once_freezes_and_restores() -> None:
+    import gc
+
+    from rig.rt import quiet_collector
+
+    before = gc.get_threshold()
+    with quiet_collector():
+        assert gc.get_freeze_count() > 0
+        assert gc.get_threshold() == (50_000, 50, 100)
+    assert gc.get_freeze_count() == 0 and gc.get_threshold() == before
+    with pytest.raises(RuntimeError), quiet_collector():
+        raise RuntimeError("a failing run")
+    assert gc.get_freeze_count() == 0 and gc.get_threshold() == before
