@@ -60,9 +60,9 @@ class LoopConfig:
         default=0,
         metadata={
             "unit": "-",
-            "doc": "SCHED_FIFO priority (1-99) of the control process and of a real-time "
-            "dry run's twin; 0 = ordinary scheduling. Needs root or CAP_SYS_NICE; 50 is a "
-            "sensible value on the stand's computer (docs/operating.md)",
+            "doc": "SCHED_FIFO priority (1-99) of the control process (a real-time dry "
+            "run's twin runs one below it); 0 = ordinary scheduling. Needs root or "
+            "CAP_SYS_NICE; 50 is a sensible value on the stand's computer (docs/operating.md)",
             "ge": 0,
             "le": 99,
         },

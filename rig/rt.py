@@ -4,10 +4,10 @@ A control loop woken by its IMU frames only keeps its latency while the kernel r
 as the frame is complete. Under the default time-sharing policy any other busy process on the
 machine (a compile, a plotting job, a second suite) gets its share of the cores first; under
 ``SCHED_FIFO`` the loop preempts every ordinary process the moment it is runnable. The control
-process asks for it at start, and so does the twin of a real-time dry run (it stands for the
-devices, which have their own clocks); the threads they start (CAN readers, the twin's clock)
-inherit it. The I/O process that records and publishes goes back to ordinary scheduling when
-it starts (:func:`ordinary_scheduling`). (``SCHED_RESET_ON_FORK`` would also reset every new
+process asks for it at start, and so does the twin of a real-time dry run, one priority below
+(it stands for the devices, which have their own clocks; :func:`twin_priority`); the threads
+they start (CAN readers, the twin's clock) inherit it. The I/O process that records and
+publishes goes back to ordinary scheduling when it starts (:func:`ordinary_scheduling`). (``SCHED_RESET_ON_FORK`` would also reset every new
 thread, which is why it is not used.)
 
 The loop sleeps between frames, so it cannot hog a core; the kernel also keeps 5 % of every
@@ -57,6 +57,16 @@ def apply_realtime_priority(priority: int, what: str) -> str:
             hint="set loop.realtime_priority = 0",
         ) from err
     return f"{what}: SCHED_FIFO priority {priority}"
+
+
+def twin_priority(loop_priority: int) -> int:
+    """The SCHED_FIFO priority of a real-time dry run's twin: one below the loop's (1 at
+    least), so the loop wins a CPU they both want; 0 (ordinary) when the loop is ordinary.
+
+    At the same priority neither preempts the other. Beside a CPU hog the loop's p99 latency
+    was 0.9-1.4 ms with the twin at the loop's priority and 0.33-0.75 ms with it one below
+    (five alternating 20 s pairs at 50; docs/architecture.md)."""
+    return max(1, loop_priority - 1) if loop_priority > 0 else 0
 
 
 def ordinary_scheduling() -> None:

@@ -43,7 +43,7 @@ from rig.faults import FaultInjector
 from rig.iosink import SinkError
 from rig.live import LiveResult, LiveRunner
 from rig.preflight import preflight
-from rig.rt import apply_realtime_priority, quiet_collector
+from rig.rt import apply_realtime_priority, quiet_collector, twin_priority
 from rig.runtime import Loop, build_devices
 from rig.supervisor import Mode
 
@@ -77,8 +77,9 @@ def twin_main(config: str | None) -> int:
     from sim.wind import build_wind
 
     cfg = load_config(config)
-    # The twin keeps the devices' time: it runs at the loop's priority (its threads inherit it).
-    scheduling = apply_realtime_priority(cfg.loop.realtime_priority, "twin")
+    # The twin keeps the devices' time: it runs real-time too (its threads inherit it), one
+    # priority below the loop.
+    scheduling = apply_realtime_priority(twin_priority(cfg.loop.realtime_priority), "twin")
     if cfg.loop.realtime_priority:
         print(f"rig {scheduling}", file=sys.stderr, flush=True)
     if (

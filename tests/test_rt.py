@@ -11,7 +11,7 @@ import pytest
 
 from drivers.errors import ConfigError
 from rig.config import from_dict
-from rig.rt import SchedulingError, apply_realtime_priority, current_policy
+from rig.rt import SchedulingError, apply_realtime_priority, current_policy, twin_priority
 
 CHILD = r"""
 import json, os, sys
@@ -80,3 +80,9 @@ def test_quiet_collector_collects_once_freezes_and_restores() -> None:
     with pytest.raises(RuntimeError), quiet_collector():
         raise RuntimeError("a failing run")
     assert gc.get_freeze_count() == 0 and gc.get_threshold() == before
+
+
+def test_the_twin_runs_one_priority_below_the_loop() -> None:
+    assert twin_priority(50) == 49 and twin_priority(2) == 1
+    assert twin_priority(1) == 1  # nothing lower is real-time
+    assert twin_priority(0) == 0  # an ordinary loop: an ordinary twin

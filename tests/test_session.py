@@ -9,7 +9,9 @@ import sys
 from pathlib import Path
 
 from rig.calibration import load_calibration
+from rig.config import load_config
 from rig.logio import iter_messages
+from rig.rt import twin_priority
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -101,6 +103,9 @@ def test_realtime_dry_run_over_pty_and_slcan(tmp_path: Path) -> None:
     events = [m.data for m in iter_messages(log, ["events"])]
     modes = [(e["previous"], e["mode"]) for e in events if e["kind"] == "transition"]
     assert ("DISARMED", "ARMED") in modes and ("ARMED", "ACTIVE") in modes, (modes, p.stderr)
+    prio = load_config(str(cfg)).loop.realtime_priority
+    if prio:  # the twin keeps the devices' time one priority below the loop
+        assert f"rig twin: SCHED_FIFO priority {twin_priority(prio)}" in p.stderr, p.stderr
     states = [m.data for m in iter_messages(log, ["state"]) if m.data["mode"] == "ACTIVE"]
     imu = list(iter_messages(log, ["imu"]))
     assert len(imu) > 800  # frames from the VN-100 twin over the pty, at about 800 Hz
