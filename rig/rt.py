@@ -7,8 +7,8 @@ machine (a compile, a plotting job, a second suite) gets its share of the cores 
 process asks for it at start, and so does the twin of a real-time dry run, one priority below
 (it stands for the devices, which have their own clocks; :func:`twin_priority`); the threads
 they start (CAN readers, the twin's clock) inherit it. The I/O process that records and
-publishes goes back to ordinary scheduling when it starts (:func:`ordinary_scheduling`). (``SCHED_RESET_ON_FORK`` would also reset every new
-thread, which is why it is not used.)
+publishes goes back to ordinary scheduling when it starts (:func:`ordinary_scheduling`).
+(``SCHED_RESET_ON_FORK`` would also reset every new thread, which is why it is not used.)
 
 The loop sleeps between frames, so it cannot hog a core; the kernel also keeps 5 % of every
 second for ordinary processes (``/proc/sys/kernel/sched_rt_runtime_us``).
