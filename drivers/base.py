@@ -172,13 +172,30 @@ class Device(abc.ABC):
 
 
 class ImuDriver(Device):
-    """An attitude and rate sensor. ``read()`` returns the next sample, waiting for it."""
+    """An attitude and rate sensor. ``read()`` returns the next sample, waiting for it.
+
+    A driver that receives on its own (an event-loop reader: ``delivers_directly``) can
+    instead hand each sample to ``on_sample`` from the callback that read it. The loop's tick
+    then runs there, at once: a sample that wakes ``read()`` reaches its tick only in the
+    event loop's next iteration, 29 us later at p50 and 67 us at p99 (measured in a real-time
+    dry run here). While ``on_sample`` is set, samples do not queue and ``read()`` is not used.
+    """
 
     role = "imu"
+    delivers_directly: ClassVar[bool] = False
 
     def __init__(self, name: str, clock: Clock) -> None:
         super().__init__(name, clock)
         self._latest: ImuSample | None = None
+        self.on_sample: Callable[[ImuSample], None] | None = None
+        """Set by the loop (drivers with ``delivers_directly`` only); None: queue for read()."""
+
+    def _deliver(self, sample: ImuSample) -> None:
+        """Hand one new sample to ``on_sample`` (which must not raise), as read() would."""
+        self._latest = sample
+        self._note_good(sample.t_ns)
+        assert self.on_sample is not None
+        self.on_sample(sample)
 
     async def read(self) -> ImuSample:
         """The next sample; raises :class:`~drivers.errors.DeviceTimeout` if none arrives."""

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from drivers.errors import DeviceTimeout, DriverIOError
+from drivers.samples import ImuSample
 from rig.commands import CommandReply, encode_reply
 from rig.runtime import Loop
 
@@ -133,6 +134,89 @@ class LiveRunner:
             }
         )
 
+    def _tick(self, imu: ImuSample, check_sink: Callable[[], str | None] | None) -> None:
+        self.loop.process(imu)
+        self.ticks += 1
+        if check_sink is not None:
+            self._check_sink(check_sink)
+        self._service_commands()
+        if self.on_tick is not None:
+            self.on_tick(self)
+
+    def _imu_silent(self, timeout: float, check_sink: Callable[[], str | None] | None) -> None:
+        # No IMU: stop the motors now and say so; keep waiting for the link.
+        loop, sup = self.loop, self.loop.supervisor
+        if sup.motors_enabled:
+            sup.failsafe(self._now_s(), f"IMU silent for more than {timeout * 1e3:.1f} ms")
+        loop.escs.stop()
+        loop.flush_events(loop.clock.now_ns())
+        if check_sink is not None:
+            self._check_sink(check_sink)
+        self._service_commands()
+
+    async def _serve_direct(
+        self,
+        timeout: float,
+        check_sink: Callable[[], str | None] | None,
+        wall0: float,
+        max_duration_s: float,
+    ) -> None:
+        """Tick in the IMU driver's reader callback (``ImuDriver.on_sample``) until the run
+        stops. A timer re-armed by every tick stands in for the read timeout: when it fires,
+        the IMU has been silent for ``timeout``, and the motors stop as in :meth:`run`. An
+        error in a tick ends the serving; :meth:`run` handles it as its own."""
+        aloop = asyncio.get_running_loop()
+        imu = self.loop.imu
+        failed: list[BaseException] = []
+        silence: list[asyncio.TimerHandle] = []
+
+        def arm() -> None:
+            if silence:
+                silence.pop().cancel()
+            silence.append(aloop.call_later(timeout, on_silent))
+
+        def stopping() -> bool:
+            if failed or self._stop.is_set():
+                return True
+            if time.monotonic() - wall0 >= max_duration_s:
+                self.request_stop("duration reached")
+                return True
+            return False
+
+        def on_sample(sample: ImuSample) -> None:
+            if stopping():
+                return
+            try:
+                self._tick(sample, check_sink)
+                arm()
+            except BaseException as err:  # handled by run(), as an error of its own loop
+                failed.append(err)
+                self._stop.set()
+
+        def on_silent() -> None:
+            silence.clear()
+            if stopping():
+                return
+            try:
+                self._imu_silent(timeout, check_sink)
+                arm()
+            except BaseException as err:
+                failed.append(err)
+                self._stop.set()
+
+        while imu.sample_waiting() and not stopping():
+            on_sample(await imu.read())  # queued before the run began: returns at once
+        imu.on_sample = on_sample
+        arm()
+        try:
+            await self._stop.wait()
+        finally:
+            imu.on_sample = None
+            if silence:
+                silence.pop().cancel()
+        if failed:
+            raise failed[0]
+
     def handle_local(self, name: str, payload: bytes) -> CommandReply:
         """A command from this process (console, dashboard in the same terminal)."""
         return self.loop.handle_command(name, payload, self._now_s())
@@ -161,6 +245,8 @@ class LiveRunner:
         for fd, calls in readers.items():
             aloop.add_reader(fd, receiving.on_readable, calls)
         try:
+            if loop.imu.delivers_directly:
+                await self._serve_direct(timeout, check_sink, wall0, max_duration_s)
             while not self._stop.is_set():
                 if time.monotonic() - wall0 >= max_duration_s:
                     self.request_stop("duration reached")
@@ -171,16 +257,7 @@ class LiveRunner:
                     async with asyncio.timeout(timeout):
                         imu = await loop.imu.read()
                 except (TimeoutError, DeviceTimeout):
-                    # No IMU: stop the motors now and say so; keep waiting for the link.
-                    if sup.motors_enabled:
-                        sup.failsafe(
-                            self._now_s(), f"IMU silent for more than {timeout * 1e3:.1f} ms"
-                        )
-                    loop.escs.stop()
-                    loop.flush_events(loop.clock.now_ns())
-                    if check_sink is not None:
-                        self._check_sink(check_sink)
-                    self._service_commands()
+                    self._imu_silent(timeout, check_sink)
                     continue
                 except DriverIOError as err:
                     if sup.motors_enabled:
@@ -189,13 +266,7 @@ class LiveRunner:
                     loop.flush_events(loop.clock.now_ns())
                     await asyncio.sleep(timeout)
                     continue
-                loop.process(imu)
-                self.ticks += 1
-                if check_sink is not None:
-                    self._check_sink(check_sink)
-                self._service_commands()
-                if self.on_tick is not None:
-                    self.on_tick(self)
+                self._tick(imu, check_sink)
         except BaseException as err:
             error = err
             sup.failsafe(self._now_s(), f"unhandled error: {type(err).__name__}: {err}")

@@ -41,6 +41,22 @@ class QueueImu(ImuDriver):
         return await self.q.get()
 
 
+class DirectImu(QueueImu):
+    """A :class:`QueueImu` that hands samples to the loop's ``on_sample`` when it is set, as
+    the VN-100 driver does from its reader callback (``delivers_directly``)."""
+
+    driver_name = "test-direct"
+    delivers_directly = True
+
+    def push(self, omega: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+        super().push(omega)
+        if self.on_sample is not None:
+            self._deliver(self.q.get_nowait())
+
+    def sample_waiting(self) -> bool:
+        return not self.q.empty()
+
+
 class NoProbes(ProbeArray):
     driver_name = "test-none"
 

@@ -9,7 +9,7 @@ import signal
 from dataclasses import replace
 
 import pytest
-from fakes import NoProbes, QueueImu, RecordingEscs
+from fakes import DirectImu, NoProbes, QueueImu, RecordingEscs
 
 from drivers.base import MonotonicClock
 from rig.config import RigConfig
@@ -18,11 +18,16 @@ from rig.runtime import Loop
 from rig.supervisor import Mode, Preflight, PreflightCheck, Supervisor
 
 
-def make(pre_ok: bool = True, imu_timeout_s: float = 0.005) -> tuple[Loop, QueueImu, RecordingEscs]:
+def make(
+    pre_ok: bool = True, imu_timeout_s: float = 0.005, direct: bool = False
+) -> tuple[Loop, QueueImu, RecordingEscs]:
+    """``direct``: an IMU that ticks the loop from its own callback (``on_sample``), as the
+    VN-100 driver does; else the loop awaits ``read()``."""
     cfg = RigConfig()
     cfg = replace(cfg, supervisor=replace(cfg.supervisor, imu_timeout_s=imu_timeout_s))
     clock = MonotonicClock()
-    imu, probes, escs = QueueImu(clock), NoProbes(clock), RecordingEscs(clock)
+    imu = DirectImu(clock) if direct else QueueImu(clock)
+    probes, escs = NoProbes(clock), RecordingEscs(clock)
     loop: Loop | None = None
     sup = Supervisor(cfg.supervisor, on_event=lambda e: loop.on_event(e) if loop else None)
     pf = Preflight((PreflightCheck("test", pre_ok, "ok" if pre_ok else "no"),))
@@ -40,8 +45,11 @@ async def _feed(imu: QueueImu, n: int, period_s: float = 1 / 800) -> None:
         await asyncio.sleep(period_s)
 
 
-async def test_commands_arm_activate_and_the_motors_follow() -> None:
-    loop, imu, escs = make(imu_timeout_s=1.0)  # a loaded machine must not trip the IMU first
+@pytest.mark.parametrize("direct", [False, True], ids=["read", "on_sample"])
+async def test_commands_arm_activate_and_the_motors_follow(direct: bool) -> None:
+    loop, imu, escs = make(
+        imu_timeout_s=1.0, direct=direct
+    )  # a loaded machine must not trip the IMU first
     runner = LiveRunner(loop)
     run = asyncio.create_task(runner.run(max_duration_s=5.0))
     await _feed(imu, 5)
@@ -57,14 +65,16 @@ async def test_commands_arm_activate_and_the_motors_follow() -> None:
     assert escs.sent[-1] == (0.0, 0.0, 0.0, 0.0)  # stopped on the way out
 
 
-async def test_imu_silence_stops_the_motors_within_the_timeout() -> None:
-    loop, imu, escs = make()
+@pytest.mark.parametrize("direct", [False, True], ids=["read", "on_sample"])
+async def test_imu_silence_stops_the_motors_within_the_timeout(direct: bool) -> None:
+    loop, imu, escs = make(direct=direct)
     runner = LiveRunner(loop)
     run = asyncio.create_task(runner.run(max_duration_s=5.0))
     await _feed(imu, 5)
     runner.handle_local("arm", b'{"confirm": true}')
     runner.handle_local("activate", b"{}")
     await _feed(imu, 10)
+    assert loop.supervisor.mode is Mode.ACTIVE  # no false alarm while the samples flow
     n_before = len(escs.sent)
     t0 = loop.clock.now_ns()
     await asyncio.sleep(0.05)  # the IMU goes silent
@@ -82,8 +92,9 @@ async def test_imu_silence_stops_the_motors_within_the_timeout() -> None:
     await run
 
 
-async def test_sigterm_estops_and_ends_the_run() -> None:
-    loop, imu, escs = make()
+@pytest.mark.parametrize("direct", [False, True], ids=["read", "on_sample"])
+async def test_sigterm_estops_and_ends_the_run(direct: bool) -> None:
+    loop, imu, escs = make(direct=direct)
     runner = LiveRunner(loop)
     run = asyncio.create_task(runner.run(max_duration_s=5.0))
     await _feed(imu, 5)
@@ -96,8 +107,11 @@ async def test_sigterm_estops_and_ends_the_run() -> None:
     assert escs.sent[-1] == (0.0, 0.0, 0.0, 0.0)
 
 
-async def test_a_controller_error_failsafes_on_that_tick_and_the_loop_goes_on() -> None:
-    loop, imu, escs = make(imu_timeout_s=1.0)  # a loaded machine must not trip the IMU first
+@pytest.mark.parametrize("direct", [False, True], ids=["read", "on_sample"])
+async def test_a_controller_error_failsafes_on_that_tick_and_the_loop_goes_on(direct: bool) -> None:
+    loop, imu, escs = make(
+        imu_timeout_s=1.0, direct=direct
+    )  # a loaded machine must not trip the IMU first
     runner = LiveRunner(loop)
     run = asyncio.create_task(runner.run(max_duration_s=5.0))
     await _feed(imu, 5)
@@ -117,8 +131,9 @@ async def test_a_controller_error_failsafes_on_that_tick_and_the_loop_goes_on() 
     await run
 
 
-async def test_an_error_in_the_loop_stops_the_motors_and_is_raised() -> None:
-    loop, imu, escs = make()
+@pytest.mark.parametrize("direct", [False, True], ids=["read", "on_sample"])
+async def test_an_error_in_the_loop_stops_the_motors_and_is_raised(direct: bool) -> None:
+    loop, imu, escs = make(direct=direct)
     runner = LiveRunner(loop)
     run = asyncio.create_task(runner.run(max_duration_s=5.0))
     await _feed(imu, 5)

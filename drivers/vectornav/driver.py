@@ -219,6 +219,7 @@ class VectorNavImu(ImuDriver):
     """A VN-100 on a serial port, streaming binary output (see the module docstring)."""
 
     driver_name = "vectornav"
+    delivers_directly = True  # frames are read by an event-loop reader (_on_readable)
     FIELD_MASK: Final = MASK_USUAL
 
     @dataclass(frozen=True, slots=True)
@@ -401,9 +402,13 @@ class VectorNavImu(ImuDriver):
             self._seen_lines = dec.parser.stats.ascii_lines
             self._handle_lines()
         if samples:
+            self.stats.frames += len(samples)
+            if self.on_sample is not None:
+                for s in samples:
+                    self._deliver(s)
+                return
             q = self._queue
             q.extend(samples)
-            self.stats.frames += len(samples)
             over = len(q) - MAX_QUEUED_FRAMES
             if over > 0:
                 for _ in range(over):
