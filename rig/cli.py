@@ -661,6 +661,8 @@ def _realtime_sim(
         "final_mode": res.final_mode,
         "events": len(loop.supervisor.events),
         "end": res.reason,
+        # The loop statistics cover its last `window` ticks, not the run (the log has each).
+        "latency_window_ticks": st.window,
         "latency_p50_us": st.latency_p50_us,
         "latency_max_us": st.latency_max_us,
         "period_jitter_ms": st.period_jitter_ms,

@@ -119,6 +119,9 @@ def test_realtime_dry_run_over_pty_and_slcan(tmp_path: Path) -> None:
     if p.returncode == 0:
         out = json.loads(p.stdout)
         assert out["final_mode"] == "DISARMED" and out["missed_imu"] < 80
+        # The summary's latency is the loop statistics' window, and says so.
+        assert 0 < out["latency_window_ticks"] <= out["ticks"]
+        assert 0 < out["latency_p50_us"] <= out["latency_max_us"]
     else:
         # A loaded 2-core machine can starve the twin process for longer than the IMU timeout:
         # then the supervisor must have stopped the motors for exactly that reason.
