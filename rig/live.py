@@ -7,6 +7,11 @@ the bus are applied between ticks. SIGINT and SIGTERM stop the motors, close the
 the run; so does any unhandled error, and so does a recorder that fails (its process dies or
 cannot write the log: data would be lost without a trace), as FAILSAFE with the reason. The
 motors are stopped on every way out.
+
+An IMU driver that reads on its own (the VN-100's event-loop reader) hands each sample over
+from the callback that read it, and the tick runs there (``ImuDriver.on_sample``); others are
+awaited. Callers enter :func:`rig.rt.quiet_collector` before they open the devices
+(:meth:`rig.session.Session.run` does).
 """
 
 from __future__ import annotations

@@ -86,9 +86,6 @@ def current_policy() -> tuple[str, int]:
     return names.get(policy, str(policy)), os.sched_getparam(0).sched_priority
 
 
-__all__ = ["SchedulingError", "apply_realtime_priority", "current_policy", "ordinary_scheduling"]
-
-
 @contextlib.contextmanager
 def quiet_collector() -> Iterator[None]:
     """Keep the garbage collector's pauses out of a process that keeps time, while inside.
@@ -109,3 +106,13 @@ def quiet_collector() -> Iterator[None]:
     finally:
         gc.set_threshold(*threshold)
         gc.unfreeze()
+
+
+__all__ = [
+    "SchedulingError",
+    "apply_realtime_priority",
+    "current_policy",
+    "ordinary_scheduling",
+    "quiet_collector",
+    "twin_priority",
+]
