@@ -173,12 +173,13 @@ class LiveRunner:
         aloop = asyncio.get_running_loop()
         imu = self.loop.imu
         failed: list[BaseException] = []
-        silence: list[asyncio.TimerHandle] = []
+        silence: asyncio.TimerHandle | None = None
 
         def arm() -> None:
-            if silence:
-                silence.pop().cancel()
-            silence.append(aloop.call_later(timeout, on_silent))
+            nonlocal silence
+            if silence is not None:
+                silence.cancel()
+            silence = aloop.call_later(timeout, on_silent)
 
         def stopping() -> bool:
             if failed or self._stop.is_set():
@@ -199,7 +200,8 @@ class LiveRunner:
                 self._stop.set()
 
         def on_silent() -> None:
-            silence.clear()
+            nonlocal silence
+            silence = None
             if stopping():
                 return
             try:
@@ -217,8 +219,8 @@ class LiveRunner:
             await self._stop.wait()
         finally:
             imu.on_sample = None
-            if silence:
-                silence.pop().cancel()
+            if silence is not None:
+                silence.cancel()
         if failed:
             raise failed[0]
 

@@ -68,6 +68,29 @@ class _ReleasableStand:
         return getattr(self._stand, name)
 
 
+def _serve_twin_commands(
+    world: _ReleasableStand, injector: FaultInjector, stop: threading.Event
+) -> None:
+    """Thread of `rig twin`: one command per stdin line from the rig process (release, or
+    fault / gust with JSON); sets ``stop`` when stdin closes."""
+    for line in sys.stdin:
+        word, _, arg = line.strip().partition(" ")
+        try:
+            if word == "release":
+                world.release_requested = True
+            elif word == "fault":
+                f = json.loads(arg)
+                t = max(0.0, world.t_s - world.t_release_s)
+                injector.apply(t, f["device"], f["kind"], f["value"], f["duration_s"])
+            elif word == "gust":
+                g = json.loads(arg)
+                t = max(0.0, world.t_s - world.t_release_s)
+                world.add_gust(t, g["amplitude_m_s"], g["duration_s"], tuple(g["direction_W"]))
+        except (ValueError, KeyError, RigError) as err:
+            print(f"rig twin: ignored {word}: {err}", file=sys.stderr, flush=True)
+    stop.set()
+
+
 def twin_main(config: str | None) -> int:
     """`rig twin`: the simulated stand in real time behind a pty (VN-100) and SLCAN (CAN).
 
@@ -105,29 +128,9 @@ def twin_main(config: str | None) -> int:
             )
 
             injector = FaultInjector(twins, [p.name for p in cfg.probe], world)
-
-            def read_stdin() -> None:
-                # One command per line from the rig process: release, or fault / gust with JSON.
-                for line in sys.stdin:
-                    word, _, arg = line.strip().partition(" ")
-                    try:
-                        if word == "release":
-                            world.release_requested = True
-                        elif word == "fault":
-                            f = json.loads(arg)
-                            t = max(0.0, world.t_s - world.t_release_s)
-                            injector.apply(t, f["device"], f["kind"], f["value"], f["duration_s"])
-                        elif word == "gust":
-                            g = json.loads(arg)
-                            t = max(0.0, world.t_s - world.t_release_s)
-                            world.add_gust(
-                                t, g["amplitude_m_s"], g["duration_s"], tuple(g["direction_W"])
-                            )
-                    except (ValueError, KeyError, RigError) as err:
-                        print(f"rig twin: ignored {word}: {err}", file=sys.stderr, flush=True)
-                stop.set()
-
-            threading.Thread(target=read_stdin, daemon=True).start()
+            threading.Thread(
+                target=_serve_twin_commands, args=(world, injector, stop), daemon=True
+            ).start()
             while not stop.wait(0.2):
                 pass
     finally:

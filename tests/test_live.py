@@ -39,17 +39,21 @@ def make(
     return loop, imu, escs
 
 
+# The runner's tests run with an IMU that is awaited (read) and one that ticks the loop from
+# its own callback (on_sample), as the VN-100 driver does.
+BOTH_WAYS = pytest.mark.parametrize("direct", [False, True], ids=["read", "on_sample"])
+
+
 async def _feed(imu: QueueImu, n: int, period_s: float = 1 / 800) -> None:
     for _ in range(n):
         imu.push()
         await asyncio.sleep(period_s)
 
 
-@pytest.mark.parametrize("direct", [False, True], ids=["read", "on_sample"])
+@BOTH_WAYS
 async def test_commands_arm_activate_and_the_motors_follow(direct: bool) -> None:
-    loop, imu, escs = make(
-        imu_timeout_s=1.0, direct=direct
-    )  # a loaded machine must not trip the IMU first
+    # A loaded machine must not trip the IMU first.
+    loop, imu, escs = make(imu_timeout_s=1.0, direct=direct)
     runner = LiveRunner(loop)
     run = asyncio.create_task(runner.run(max_duration_s=5.0))
     await _feed(imu, 5)
@@ -65,7 +69,7 @@ async def test_commands_arm_activate_and_the_motors_follow(direct: bool) -> None
     assert escs.sent[-1] == (0.0, 0.0, 0.0, 0.0)  # stopped on the way out
 
 
-@pytest.mark.parametrize("direct", [False, True], ids=["read", "on_sample"])
+@BOTH_WAYS
 async def test_imu_silence_stops_the_motors_within_the_timeout(direct: bool) -> None:
     loop, imu, escs = make(direct=direct)
     runner = LiveRunner(loop)
@@ -92,7 +96,7 @@ async def test_imu_silence_stops_the_motors_within_the_timeout(direct: bool) -> 
     await run
 
 
-@pytest.mark.parametrize("direct", [False, True], ids=["read", "on_sample"])
+@BOTH_WAYS
 async def test_sigterm_estops_and_ends_the_run(direct: bool) -> None:
     loop, imu, escs = make(direct=direct)
     runner = LiveRunner(loop)
@@ -107,11 +111,10 @@ async def test_sigterm_estops_and_ends_the_run(direct: bool) -> None:
     assert escs.sent[-1] == (0.0, 0.0, 0.0, 0.0)
 
 
-@pytest.mark.parametrize("direct", [False, True], ids=["read", "on_sample"])
+@BOTH_WAYS
 async def test_a_controller_error_failsafes_on_that_tick_and_the_loop_goes_on(direct: bool) -> None:
-    loop, imu, escs = make(
-        imu_timeout_s=1.0, direct=direct
-    )  # a loaded machine must not trip the IMU first
+    # A loaded machine must not trip the IMU first.
+    loop, imu, escs = make(imu_timeout_s=1.0, direct=direct)
     runner = LiveRunner(loop)
     run = asyncio.create_task(runner.run(max_duration_s=5.0))
     await _feed(imu, 5)
@@ -131,7 +134,7 @@ async def test_a_controller_error_failsafes_on_that_tick_and_the_loop_goes_on(di
     await run
 
 
-@pytest.mark.parametrize("direct", [False, True], ids=["read", "on_sample"])
+@BOTH_WAYS
 async def test_an_error_in_the_loop_stops_the_motors_and_is_raised(direct: bool) -> None:
     loop, imu, escs = make(direct=direct)
     runner = LiveRunner(loop)

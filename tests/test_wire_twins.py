@@ -760,16 +760,21 @@ def test_slcan_bus_in_another_process_receives_the_twin_frames() -> None:
 # ----------------------------------------------------------------------------------- realtime
 
 
-async def test_realtime_twins_stream_on_the_wall_clock() -> None:
-    from drivers.base import MonotonicClock
-
-    clock = MonotonicClock()
-    world = Stand(
+def _ideal_stand() -> Stand:
+    """The stand with ideal sensors and static rotors, for the realtime thread's tests."""
+    return Stand(
         StandParams(),
         sensors=SensorsConfig(ideal=True),
         probes=tuple(ProbeModel.from_geometry(g) for g in GEOMETRY),
         rotor_model="static",
     )
+
+
+async def test_realtime_twins_stream_on_the_wall_clock() -> None:
+    from drivers.base import MonotonicClock
+
+    clock = MonotonicClock()
+    world = _ideal_stand()
     twins = WireTwins(
         imu_options=VectorNavImu.Config(),
         esc_options=DroneCanEscs.Config(),
@@ -832,13 +837,7 @@ async def test_realtime_twins_build_each_frame_from_the_stand_at_its_due_time() 
     # two: the stand is at exactly k periods when frame k is built, however slow the plant.
     from drivers.base import MonotonicClock
 
-    stand = Stand(
-        StandParams(),
-        sensors=SensorsConfig(ideal=True),
-        probes=tuple(ProbeModel.from_geometry(g) for g in GEOMETRY),
-        rotor_model="static",
-    )
-    world = _SlowRecordingStand(stand, step_s=0.0008)
+    world = _SlowRecordingStand(_ideal_stand(), step_s=0.0008)
     clock = MonotonicClock()
     twins = WireTwins(
         imu_options=VectorNavImu.Config(), world=world, clock=clock, rng=np.random.default_rng(3)
