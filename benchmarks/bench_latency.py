@@ -8,6 +8,10 @@ beside it, each with ordinary scheduling and with ``loop.realtime_priority = 50`
 for the rig and the twin; skipped with a note where the system refuses it), side by side.
 FLOWRIG_BENCH_LATENCY_S sets the length of each run (default 60 s; the target is stated over
 600 s); FLOWRIG_BENCH_LATENCY_PRIORITIES the priorities to run (default "0,50").
+
+Beside each run a witness per CPU (:mod:`benchmarks.stall_witness`, SCHED_FIFO 99) notes the
+times the machine itself did not run; each IMU gap longer than 10 ms is reported with whether
+such a stall covers it. FLOWRIG_BENCH_WITNESS=0 runs without the witnesses.
 """
 
 from __future__ import annotations
@@ -20,7 +24,12 @@ import sys
 import tempfile
 from pathlib import Path
 
+from benchmarks.stall_witness import Stall, Witnesses
 from rig.logio import iter_messages
+
+# An IMU gap this long (between the reads that delivered frames) is reported with whether a
+# machine stall (benchmarks.stall_witness) covers it.
+GAP_S = 0.010
 
 
 def _pct(xs: list[float], q: float) -> float:
@@ -33,6 +42,9 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
     log = tmp / "rt.mcap"
     config = tmp / "rig.toml"
     config.write_text(f"[loop]\nrealtime_priority = {priority}\n", encoding="utf-8")
+    witnesses = Witnesses()
+    if os.environ.get("FLOWRIG_BENCH_WITNESS", "1") != "0":
+        witnesses.start()
     hog = None
     if busy:
         hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
@@ -60,6 +72,7 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
         if hog is not None:
             hog.kill()
             hog.wait()
+        stalls = witnesses.stop()
     sched = f"SCHED_FIFO {priority}" if priority else "ordinary    "
     label = ("with a CPU hog" if busy else "idle          ") + "  " + sched
     if not log.exists():
@@ -77,11 +90,9 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
     # back to when it was due (ImuFrameDecoder), so its latency is a period longer. These
     # make the tail on this machine (docs/architecture.md).
     frame = _usual_frame_bytes()
-    reads = [
-        len(base64.b64decode(m.data["data"]))  # bytes travel base64 in the JSON
-        for m in iter_messages(log, ["raw_imu"])
-        if m.data["t_s"] >= 0.0
-    ]
+    raw = [m for m in iter_messages(log, ["raw_imu"]) if m.data["t_s"] >= 0.0]
+    reads = [len(base64.b64decode(m.data["data"])) for m in raw]  # bytes travel base64 in JSON
+    gaps = _gaps([m.log_time_ns * 1e-9 for m in raw], GAP_S)
     multi = sum(n >= 2 * frame for n in reads)
     bursts = f"{100.0 * multi / len(reads):.2f} %" if reads else "n/a (raw frames not logged)"
     if not lat:
@@ -93,6 +104,30 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
         f"latency {label} {len(lat):7d} ticks  p50 {p50:7.0f} us  p99 {p99:7.0f} us"
         f"  max {max(lat):8.0f} us  (p99 target {target:.0f} us, ratio {p99 / target:.2f})"
         f"  missed IMU samples {missed}  reads of 2+ frames {bursts}  {end}"
+        f"\n    {_stall_line(stalls, gaps, witnesses)}"
+    )
+
+
+def _gaps(times_s: list[float], longer_than_s: float) -> list[tuple[float, float]]:
+    """The spans between consecutive reads longer than ``longer_than_s``."""
+    return [(a, b) for a, b in itertools.pairwise(times_s) if b - a > longer_than_s]
+
+
+def _stall_line(stalls: list[Stall], gaps: list[tuple[float, float]], w: Witnesses) -> str:
+    """What the witnesses saw, and how many of the run's IMU gaps fall in a machine stall."""
+    covered = sum(any(s.overlaps(a, b) for s in stalls) for a, b in gaps)
+    # A stall that another CPU's witness shared: the whole machine stood still.
+    shared = [s for s in stalls if any(o.cpu != s.cpu and o.overlaps(*s.span) for o in stalls)]
+    longest = sorted(stalls, key=lambda s: -s.late_ms)[:5]
+    t0 = w.started_s
+    listed = ", ".join(
+        f"{s.late_ms:.1f} ms on cpu {s.cpu} at {s.start_s - t0:.1f} s" for s in longest
+    )
+    return (
+        f"machine stalls (a {w.policies()} sleeper per CPU woke > {w.threshold_ms:g} ms late):"
+        f" {len(stalls)}, {len(shared)} of them shared by another CPU"
+        f"{' (longest: ' + listed + ')' if stalls else ''};"
+        f" IMU gaps > {GAP_S * 1e3:g} ms: {len(gaps)}, {covered} of them inside a machine stall"
     )
 
 
