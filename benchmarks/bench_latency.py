@@ -30,6 +30,11 @@ from rig.logio import iter_messages
 # An IMU gap this long (between the reads that delivered frames) is reported with whether a
 # machine stall (benchmarks.stall_witness) covers it.
 GAP_S = 0.010
+# The windows of a run over which latency is also given split by whether the machine ran on
+# time in them: no witness woke more than CLEAN_MS late (idle or beside a hog, their wake-ups
+# here are at most about 0.9 ms late while the machine runs).
+WINDOW_S = 10.0
+CLEAN_MS = 1.0
 
 
 def _pct(xs: list[float], q: float) -> float:
@@ -77,7 +82,8 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
     label = ("with a CPU hog" if busy else "idle          ") + "  " + sched
     if not log.exists():
         return f"latency {label}: did not run ({p.stderr.strip()[-300:]})"
-    lat = [m.data["latency_us"] for m in iter_messages(log, ["control"]) if m.data["t_s"] >= 0.0]
+    ctl = [m for m in iter_messages(log, ["control"]) if m.data["t_s"] >= 0.0]
+    lat = [m.data["latency_us"] for m in ctl]
     imu = [m.data for m in iter_messages(log, ["imu"])]
     seqs = [d["seq"] for d in imu]
     # decoded but not ticked on (seq gaps), and not decoded at all (the device clock jumps)
@@ -105,6 +111,37 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
         f"  max {max(lat):8.0f} us  (p99 target {target:.0f} us, ratio {p99 / target:.2f})"
         f"  missed IMU samples {missed}  reads of 2+ frames {bursts}  {end}"
         f"\n    {_stall_line(stalls, gaps, witnesses)}"
+        f"\n    {_window_line([m.log_time_ns * 1e-9 for m in ctl], lat, witnesses)}"
+    )
+
+
+def _window_line(t_s: list[float], lat: list[float], w: Witnesses) -> str:
+    """p99 over the windows of the run in which the machine ran on time (no witness woke more
+    than CLEAN_MS late) and over the others: how much of the tail the machine's stalls make."""
+    if not w.reports or not t_s:
+        return "latency by window: no witness ran"
+    clean: list[float] = []
+    other: list[float] = []
+    n_clean = n_all = 0
+    start = t_s[0]
+    i = 0
+    while i < len(t_s):
+        j = i
+        while j < len(t_s) and t_s[j] < start + WINDOW_S:
+            j += 1
+        worst = w.worst_ms(start, start + WINDOW_S)
+        ok = worst is not None and worst <= CLEAN_MS
+        (clean if ok else other).extend(lat[i:j])
+        n_clean += ok
+        n_all += 1
+        i, start = j, start + WINDOW_S
+
+    def p99(xs: list[float]) -> str:
+        return f"{_pct(xs, 0.99):.0f} us" if xs else "-"
+
+    return (
+        f"p99 over the {WINDOW_S:g} s windows in which no witness woke more than {CLEAN_MS:g} ms"
+        f" late: {p99(clean)} ({n_clean} of {n_all} windows); over the others: {p99(other)}"
     )
 
 

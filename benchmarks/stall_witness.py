@@ -9,8 +9,8 @@ IMU gap in a real-time dry run that coincides with such a stall was the machine'
 rig's or the twin's.
 
 It runs until SIGTERM, SIGINT or the end of ``--duration``, then prints one JSON object:
-the CPU, the policy it got, the number of wake-ups, their p50/p99 lateness and the stalls as
-``[wall-clock start in s, lateness in ms]``.
+the CPU, the policy it got, the number of wake-ups, their p50/p99 lateness, the stalls as
+``[wall-clock start in s, lateness in ms]`` and the latest wake-up of every wall-clock second.
 """
 
 from __future__ import annotations
@@ -48,6 +48,7 @@ def watch(cpu: int, threshold_s: float, duration_s: float) -> dict[str, Any]:
     mono, wall, sleep = time.monotonic, time.time, time.sleep
     late_us: list[int] = []
     stalls: list[tuple[float, float]] = []
+    worst: dict[int, float] = {}  # wall-clock second -> the latest wake-up in it (s)
     end = mono() + duration_s
     while not stop:
         t0 = mono()
@@ -56,9 +57,12 @@ def watch(cpu: int, threshold_s: float, duration_s: float) -> dict[str, Any]:
         sleep(SLEEP_S)
         late = mono() - t0 - SLEEP_S
         late_us.append(int(late * 1e6))
+        at = wall() - late  # when the sleep should have ended
+        sec = int(at)
+        if late > worst.get(sec, -1.0):
+            worst[sec] = late
         if late > threshold_s:
-            # The stall began when the sleep should have ended.
-            stalls.append((round(wall() - late, 6), round(late * 1e3, 3)))
+            stalls.append((round(at, 6), round(late * 1e3, 3)))
     late_us.sort()
     n = len(late_us)
     return {
@@ -69,6 +73,7 @@ def watch(cpu: int, threshold_s: float, duration_s: float) -> dict[str, Any]:
         "p99_us": late_us[min(n - 1, int(0.99 * n))] if n else None,
         "max_ms": late_us[-1] / 1e3 if n else None,
         "stalls": stalls,
+        "worst_ms_by_s": [[sec, round(v * 1e3, 3)] for sec, v in sorted(worst.items())],
     }
 
 
@@ -127,6 +132,13 @@ class Witnesses:
             (Stall(r["cpu"], s, late) for r in self.reports for s, late in r["stalls"]),
             key=lambda s: s.start_s,
         )
+
+    def worst_ms(self, a_s: float, b_s: float) -> float | None:
+        """The latest wake-up of any witness in the wall-clock seconds that [a_s, b_s) touches
+        (None if no witness ran then)."""
+        lo, hi = int(a_s), int(b_s)
+        got = [ms for r in self.reports for sec, ms in r["worst_ms_by_s"] if lo <= sec <= hi]
+        return max(got) if got else None
 
     def policies(self) -> str:
         return ", ".join(sorted({r["policy"] for r in self.reports})) or "no witness ran"

@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from benchmarks.bench_latency import _gaps, _stall_line
+from benchmarks.bench_latency import _gaps, _stall_line, _window_line
 from benchmarks.stall_witness import Stall, Witnesses
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,7 +34,7 @@ def test_gaps_are_the_spans_between_reads_longer_than_the_limit() -> None:
 def test_the_report_counts_shared_stalls_and_the_gaps_inside_them() -> None:
     w = Witnesses()
     w.started_s = 100.0
-    w.reports = [{"policy": "SCHED_FIFO 99", "stalls": []}]
+    w.reports = [{"policy": "SCHED_FIFO 99", "stalls": [], "worst_ms_by_s": []}]
     stalls = [Stall(0, 110.0, 12.0), Stall(1, 110.005, 8.0), Stall(1, 150.0, 6.0)]
     line = _stall_line(stalls, [(109.99, 110.02), (130.0, 131.0)], w)
     assert "SCHED_FIFO 99 sleeper" in line
@@ -73,3 +73,20 @@ def test_witnesses_run_one_per_cpu_until_stopped() -> None:
     assert stalls == []
     assert sorted(r["cpu"] for r in w.reports) == sorted(os.sched_getaffinity(0))
     assert all(r["wakes"] > 10 for r in w.reports)
+
+
+def test_latency_is_split_by_whether_the_machine_ran_on_time_in_each_window() -> None:
+    w = Witnesses()
+    # Seconds 100-119 on time on both CPUs but for second 112 on cpu 1 (a 6 ms stall).
+    on_time = [[sec, 0.2] for sec in range(100, 120)]
+    late = [[sec, 6.0 if sec == 112 else 0.3] for sec in range(100, 120)]
+    w.reports = [{"worst_ms_by_s": on_time}, {"worst_ms_by_s": late}]
+    assert w.worst_ms(100.0, 109.9) == 0.3
+    assert w.worst_ms(110.0, 119.9) == 6.0
+    assert w.worst_ms(200.0, 201.0) is None
+    t = [100.0 + 0.01 * k for k in range(2000)]  # 20 s of ticks, two 10 s windows
+    lat = [150.0] * 1000 + [5000.0] * 1000  # the second window is the slow one
+    line = _window_line(t, lat, w)
+    assert "no witness woke more than 1 ms late: 150 us (1 of 2 windows)" in line
+    assert "over the others: 5000 us" in line
+    assert _window_line(t, lat, Witnesses()) == "latency by window: no witness ran"
