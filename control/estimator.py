@@ -31,6 +31,7 @@ import numpy as np
 import numpy.typing as npt
 
 from control.probes import ProbeModel, Vec3
+from control.record import record
 from control.so3 import FloatArray
 
 Status = Literal["ok", "degraded", "unavailable"]
@@ -179,7 +180,7 @@ class ProbeReading(NamedTuple):
     """Differential pressure as read, before zero offsets (Pa)."""
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class WindEstimate:
     """The wind estimate at ``t_s``: what the Eq. 2 feed-forward consumes."""
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from control.allocation import SATURATION_MODES, saturate
+from control.record import record
 from control.so3 import FloatArray
 
 _I3 = np.eye(3)
@@ -91,14 +92,14 @@ class Setpoint:
         return Setpoint(R_d=_I3.copy() if R_d is None else R_d)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class ControllerState:
     """The only memory of the controller: the integral of e_R (rad s)."""
 
     e_I: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class ControlOutput:
     """Everything one controller tick computed, for the motors, the log and the operator."""
 

@@ -7,10 +7,10 @@ of R_WB (see ``control.so3``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from control.record import record
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class ImuSample:
     """One IMU output: attitude, rates and specific force in the body frame."""
 
@@ -23,7 +23,7 @@ class ImuSample:
     accel_B_m_s2: tuple[float, float, float]
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class ProbeSample:
     """One differential-pressure reading of one fore/aft probe."""
 
@@ -35,7 +35,7 @@ class ProbeSample:
     temperature_K: float
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class EscTelemetry:
     """Status of one ESC."""
 

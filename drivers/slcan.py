@@ -54,6 +54,8 @@ from typing import Final, TypeAlias
 
 import can
 
+from control.record import record
+
 __all__ = [
     "BELL",
     "BITRATES",
@@ -106,7 +108,7 @@ def _is_hex(b: bytes) -> bool:
 # --------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class SlcanFrame:
     """A t/T/r/R line: a classic CAN frame, optionally with the Z1 timestamp (ms, 0..0xFFFF)."""
 

@@ -11,15 +11,16 @@ import dataclasses
 import json
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass
 from typing import Any, ClassVar, get_args, get_origin, get_type_hints
 
 import msgspec
 
+from control.record import record
+
 FORMAT_VERSION = 1
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class StateMsg:
     """Attitude state and errors, one per tick."""
 
@@ -37,7 +38,7 @@ class StateMsg:
     """Supervisor mode (DISARMED, ARMED, ACTIVE, FAILSAFE, ESTOP)."""
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class ControlMsg:
     """What the controller computed and sent, one per tick."""
 
@@ -63,7 +64,7 @@ class ControlMsg:
     """IMU sample complete -> this command handed to the ESC driver (0 in lockstep)."""
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class ImuMsg:
     """One IMU sample as the driver delivered it."""
 
@@ -76,7 +77,7 @@ class ImuMsg:
     accel_B_m_s2: tuple[float, float, float]
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class ProbeMsg:
     """One differential-pressure sample of one probe."""
 
@@ -89,7 +90,7 @@ class ProbeMsg:
     temperature_K: float
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class EscMsg:
     """Telemetry of one ESC."""
 
@@ -103,7 +104,7 @@ class EscMsg:
     error_count: int
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class WindMsg:
     """The wind estimate (body frame) and, in dry runs, the true relative wind."""
 
@@ -119,7 +120,7 @@ class WindMsg:
     """NaN on hardware, where the truth is unknown."""
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class LoopStatsMsg:
     """Timing of the loop over the last window of ticks."""
 
@@ -142,7 +143,7 @@ class LoopStatsMsg:
     sink_dropped: int
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class EventMsg:
     """A supervisor event: transition, degradation, rejected request."""
 
@@ -154,7 +155,7 @@ class EventMsg:
     reason: str
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class SerialBytesMsg:
     """Bytes as read from a serial device (VN-100), base64 in JSON."""
 
@@ -164,7 +165,7 @@ class SerialBytesMsg:
     data: bytes
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class CanFrameMsg:
     """One CAN frame received or sent (DroneCAN), data base64 in JSON."""
 
@@ -178,7 +179,7 @@ class CanFrameMsg:
     data: bytes
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class CalibrationMsg:
     """Probe zero offsets and gyro bias in force from now on."""
 
@@ -190,7 +191,7 @@ class CalibrationMsg:
     source: str
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class TruthMsg:
     """Dry runs only: the simulated stand's true state."""
 

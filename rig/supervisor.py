@@ -18,6 +18,8 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from control.record import record
+
 
 class Mode(enum.StrEnum):
     DISARMED = "DISARMED"
@@ -142,7 +144,7 @@ class Preflight:
         return "; ".join(f"{c.name}: {c.detail}" for c in self.checks if not c.ok)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Watch:
     """What the loop knows this tick, for the watchdogs."""
 

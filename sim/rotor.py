@@ -44,6 +44,7 @@ from typing import Any, TypeVar
 import numpy as np
 import numpy.typing as npt
 
+from control.record import record
 from sim.params import SPIN_DIRECTIONS, StandParams
 
 FloatArray = npt.NDArray[np.float64]
@@ -246,7 +247,7 @@ def _constants(params: StandParams | RotorConstants) -> RotorConstants:
 # ---------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class RotorAero:
     """Aerodynamic state of each rotor. Every field has the leading shape ``(..., 4)`` of the
     inputs (``torque_B_Nm``: ``(..., 4, 3)``).

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from control.probes import ProbeModel
+from control.record import record
 from control.so3 import FloatArray, quat_from_R
 
 
@@ -186,7 +187,7 @@ class ProbeSensorModel:
         return tuple(out)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class ImuReading:
     """What the IMU outputs: attitude (filter), compensated rates, specific force."""
 
@@ -315,7 +316,7 @@ def _qmul(
     )
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class EscReading:
     rpm: float
     voltage_V: float

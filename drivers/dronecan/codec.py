@@ -62,6 +62,8 @@ import dronecan
 from dronecan.transport import Frame as _LibFrame
 from dronecan.transport import Transfer as _LibTransfer
 
+from control.record import record
+
 __all__ = [
     "PRIORITY_HIGH",
     "PRIORITY_HIGHEST",
@@ -105,7 +107,7 @@ _TID_MASK: Final = 0x1F
 # --------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class RawCommand:
     """``uavcan.equipment.esc.RawCommand``: one normalised setpoint per ESC.
 
@@ -122,7 +124,7 @@ class RawCommand:
     cmd: tuple[int, ...]
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class EscStatus:
     """``uavcan.equipment.esc.Status``: telemetry of one ESC. Unknown floats are NaN.
 
@@ -174,7 +176,7 @@ class RawAirData:
     covariance: tuple[float, ...] = ()
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class NodeStatus:
     """``uavcan.protocol.NodeStatus``, published by every node at 1..500 Hz.
 
@@ -217,7 +219,7 @@ def message_type(data_type_id: int) -> type[Message]:
         raise KeyError(f"unsupported data type id {data_type_id!r}; supported: {valid}") from None
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Decoded:
     """One received transfer.
 

@@ -38,6 +38,7 @@ from typing import Final
 
 import numpy as np
 
+from control.record import record
 from drivers.vectornav.protocol import (
     ASYNC_MODE_BOTH,
     GROUP_COMMON,
@@ -87,7 +88,7 @@ _HEX4: Final = re.compile(r"[0-9A-Fa-f]{1,4}")
 _EOL: Final = re.compile(rb"[\r\n]")
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class VnSample:
     """What the sensor measures at one instant, in the VN-100's units and body frame.
 

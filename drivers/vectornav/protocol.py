@@ -48,6 +48,8 @@ from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any, Final
 
+from control.record import record
+
 __all__ = [
     "ASYNC_MODE_BOTH",
     "ASYNC_MODE_OFF",
@@ -267,7 +269,7 @@ def validate_common_mask(mask: int, *, allow_reserved: bool = False) -> int:
 # --------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class VnFrame:
     """One decoded Common-group (0x01) binary frame. Fields the mask did not select are None.
 
