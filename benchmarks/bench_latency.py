@@ -110,7 +110,7 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
         f"latency {label} {len(lat):7d} ticks  p50 {p50:7.0f} us  p99 {p99:7.0f} us"
         f"  max {max(lat):8.0f} us  (p99 target {target:.0f} us, ratio {p99 / target:.2f})"
         f"  missed IMU samples {missed}  reads of 2+ frames {bursts}  {end}"
-        f"\n    {_stall_line(stalls, gaps, witnesses)}"
+        f"\n    {_stall_line(stalls, gaps, witnesses, ctl[0].log_time_ns * 1e-9)}"
         f"\n    {_window_line([m.log_time_ns * 1e-9 for m in ctl], lat, witnesses)}"
     )
 
@@ -150,15 +150,17 @@ def _gaps(times_s: list[float], longer_than_s: float) -> list[tuple[float, float
     return [(a, b) for a, b in itertools.pairwise(times_s) if b - a > longer_than_s]
 
 
-def _stall_line(stalls: list[Stall], gaps: list[tuple[float, float]], w: Witnesses) -> str:
-    """What the witnesses saw, and how many of the run's IMU gaps fall in a machine stall."""
+def _stall_line(
+    stalls: list[Stall], gaps: list[tuple[float, float]], w: Witnesses, t0_s: float
+) -> str:
+    """What the witnesses saw, and how many of the run's IMU gaps fall in a machine stall.
+    Stall times are given from ``t0_s`` (wall clock): the release, the log's t = 0."""
     covered = sum(any(s.overlaps(a, b) for s in stalls) for a, b in gaps)
     # A stall that another CPU's witness shared: the whole machine stood still.
     shared = [s for s in stalls if any(o.cpu != s.cpu and o.overlaps(*s.span) for o in stalls)]
     longest = sorted(stalls, key=lambda s: -s.late_ms)[:5]
-    t0 = w.started_s
     listed = ", ".join(
-        f"{s.late_ms:.1f} ms on cpu {s.cpu} at {s.start_s - t0:.1f} s" for s in longest
+        f"{s.late_ms:.1f} ms on cpu {s.cpu} at t = {s.start_s - t0_s:.1f} s" for s in longest
     )
     return (
         f"machine stalls (a {w.policies()} sleeper per CPU woke > {w.threshold_ms:g} ms late):"

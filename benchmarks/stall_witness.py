@@ -98,10 +98,8 @@ class Witnesses:
         self.threshold_ms = threshold_ms
         self._procs: list[subprocess.Popen[str]] = []
         self.reports: list[dict[str, Any]] = []
-        self.started_s = time.time()
 
     def start(self) -> None:
-        self.started_s = time.time()
         for cpu in sorted(os.sched_getaffinity(0)):
             self._procs.append(
                 subprocess.Popen(

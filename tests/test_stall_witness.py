@@ -33,15 +33,14 @@ def test_gaps_are_the_spans_between_reads_longer_than_the_limit() -> None:
 
 def test_the_report_counts_shared_stalls_and_the_gaps_inside_them() -> None:
     w = Witnesses()
-    w.started_s = 100.0
     w.reports = [{"policy": "SCHED_FIFO 99", "stalls": [], "worst_ms_by_s": []}]
     stalls = [Stall(0, 110.0, 12.0), Stall(1, 110.005, 8.0), Stall(1, 150.0, 6.0)]
-    line = _stall_line(stalls, [(109.99, 110.02), (130.0, 131.0)], w)
+    line = _stall_line(stalls, [(109.99, 110.02), (130.0, 131.0)], w, t0_s=100.0)
     assert "SCHED_FIFO 99 sleeper" in line
     assert ": 3, 2 of them shared by another CPU" in line
-    assert "12.0 ms on cpu 0 at 10.0 s" in line
+    assert "12.0 ms on cpu 0 at t = 10.0 s" in line
     assert "IMU gaps > 10 ms: 2, 1 of them inside a machine stall" in line
-    quiet = _stall_line([], [], w)
+    quiet = _stall_line([], [], w, t0_s=100.0)
     assert ": 0, 0 of them shared" in quiet and "longest" not in quiet
 
 
