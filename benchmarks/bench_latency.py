@@ -120,21 +120,19 @@ def _window_line(t_s: list[float], lat: list[float], w: Witnesses) -> str:
     than CLEAN_MS late) and over the others: how much of the tail the machine's stalls make."""
     if not w.reports or not t_s:
         return "latency by window: no witness ran"
+    windows: dict[int, list[float]] = {}
+    for t, x in zip(t_s, lat, strict=True):
+        windows.setdefault(int((t - t_s[0]) // WINDOW_S), []).append(x)
     clean: list[float] = []
     other: list[float] = []
-    n_clean = n_all = 0
-    start = t_s[0]
-    i = 0
-    while i < len(t_s):
-        j = i
-        while j < len(t_s) and t_s[j] < start + WINDOW_S:
-            j += 1
-        worst = w.worst_ms(start, start + WINDOW_S)
+    n_clean = 0
+    for k, xs in windows.items():
+        a = t_s[0] + k * WINDOW_S
+        worst = w.worst_ms(a, a + WINDOW_S)
         ok = worst is not None and worst <= CLEAN_MS
-        (clean if ok else other).extend(lat[i:j])
+        (clean if ok else other).extend(xs)
         n_clean += ok
-        n_all += 1
-        i, start = j, start + WINDOW_S
+    n_all = len(windows)
 
     def p99(xs: list[float]) -> str:
         return f"{_pct(xs, 0.99):.0f} us" if xs else "-"

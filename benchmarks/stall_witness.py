@@ -88,7 +88,8 @@ class Stall:
         return self.start_s, self.start_s + self.late_ms * 1e-3
 
     def overlaps(self, a_s: float, b_s: float) -> bool:
-        return self.start_s < b_s and self.start_s + self.late_ms * 1e-3 > a_s
+        start, end = self.span
+        return start < b_s and end > a_s
 
 
 class Witnesses:

@@ -167,19 +167,16 @@ class LiveRunner:
         max_duration_s: float,
     ) -> None:
         """Tick in the IMU driver's reader callback (``ImuDriver.on_sample``) until the run
-        stops. A timer re-armed by every tick stands in for the read timeout: when it fires,
-        the IMU has been silent for ``timeout``, and the motors stop as in :meth:`run`. An
-        error in a tick ends the serving; :meth:`run` handles it as its own."""
+        stops. A timer stands in for the read timeout: it fires ``timeout`` after the last
+        tick (each tick only notes its time; the timer moves itself on when it finds a tick
+        newer than it was set for), and then the IMU has been silent for ``timeout``: the
+        motors stop as in :meth:`run`. An error in a tick ends the serving; :meth:`run`
+        handles it as its own."""
         aloop = asyncio.get_running_loop()
         imu = self.loop.imu
         failed: list[BaseException] = []
         silence: asyncio.TimerHandle | None = None
-
-        def arm() -> None:
-            nonlocal silence
-            if silence is not None:
-                silence.cancel()
-            silence = aloop.call_later(timeout, on_silent)
+        last = aloop.time()  # of the last tick, or of the last silence handled
 
         def stopping() -> bool:
             if failed or self._stop.is_set():
@@ -190,23 +187,29 @@ class LiveRunner:
             return False
 
         def on_sample(sample: ImuSample) -> None:
+            nonlocal last
             if stopping():
                 return
             try:
                 self._tick(sample, check_sink)
-                arm()
+                last = aloop.time()
             except BaseException as err:  # handled by run(), as an error of its own loop
                 failed.append(err)
                 self._stop.set()
 
         def on_silent() -> None:
-            nonlocal silence
+            nonlocal silence, last
+            due = last + timeout
+            if aloop.time() < due:  # a tick since the timer was set
+                silence = aloop.call_at(due, on_silent)
+                return
             silence = None
             if stopping():
                 return
             try:
                 self._imu_silent(timeout, check_sink)
-                arm()
+                last = aloop.time()
+                silence = aloop.call_at(last + timeout, on_silent)
             except BaseException as err:
                 failed.append(err)
                 self._stop.set()
@@ -214,7 +217,8 @@ class LiveRunner:
         while imu.sample_waiting() and not stopping():
             on_sample(await imu.read())  # queued before the run began: returns at once
         imu.on_sample = on_sample
-        arm()
+        last = aloop.time()
+        silence = aloop.call_at(last + timeout, on_silent)
         try:
             await self._stop.wait()
         finally:
