@@ -8,6 +8,7 @@ release, goes ACTIVE. t = 0 is the release; warm-up messages carry negative time
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import time
 from collections.abc import Callable
@@ -27,7 +28,7 @@ from drivers.twins import WireTwins
 from rig.config import RigConfig, config_hash, to_dict
 from rig.errors import ConfigError, SupervisorError
 from rig.faults import FaultInjector
-from rig.iosink import InlineSink, ProcessSink, Sink
+from rig.iosink import InlineSink, ProcessSink, Sink, SinkError
 from rig.preflight import preflight
 from rig.recorder import Recorder
 from rig.runtime import Loop, build_devices, setpoint_from
@@ -266,6 +267,18 @@ def build_twins(
     )
 
 
+def _discard(sink: Sink | None, log_path: Path | None) -> None:
+    """Close the sink of a run that failed before its first tick, and remove its log (which
+    holds no message)."""
+    if sink is None:
+        return
+    with contextlib.suppress(SinkError):
+        sink.close()
+    if log_path is not None:
+        with contextlib.suppress(OSError):
+            log_path.unlink()
+
+
 async def run_lockstep(
     cfg: RigConfig,
     duration_s: float,
@@ -288,46 +301,54 @@ async def run_lockstep(
     n_warm = max(1, round(cfg.sim.warmup_s * cfg.loop.rate_hz))
     root = np.random.default_rng(cfg.sim.seed)
     g_world, g_wind, g_dev = root.spawn(3)
-    base_dir = Path(cfg.source).parent if Path(cfg.source).is_file() else None
-    wind = build_wind(cfg.wind, g_wind, duration_s, 1.0 / cfg.loop.rate_hz, base_dir=base_dir)
-    models = probe_models(cfg)
-    world = build_stand(cfg, g_world, wind)
-    twins = build_twins(cfg, world, clock, g_dev)
-    ctx = DeviceContext(clock=clock, world=world, rng=g_dev, probe_geometry=cfg.probe)
-    imu, probes, escs = build_devices(cfg, ctx, twins)
-    estimator = WindEstimator(models, cfg.estimator)
-    ff = feedforward_for(cfg.plant)
+    # The I/O process first: a new interpreter, whose imports then overlap with the build of
+    # the stand (numba loading the plant's kernels) instead of competing with the run for the
+    # two cores. A 10 s lockstep run with a log went from 9.6x to 10.5x real time (rig sim).
     sink = open_sink(cfg, log_path, "lockstep", block=True, inline=inline_sink)
-    injector = FaultInjector(twins, [p.name for p in cfg.probe], world)
+    try:
+        base_dir = Path(cfg.source).parent if Path(cfg.source).is_file() else None
+        wind = build_wind(cfg.wind, g_wind, duration_s, 1.0 / cfg.loop.rate_hz, base_dir=base_dir)
+        models = probe_models(cfg)
+        world = build_stand(cfg, g_world, wind)
+        twins = build_twins(cfg, world, clock, g_dev)
+        ctx = DeviceContext(clock=clock, world=world, rng=g_dev, probe_geometry=cfg.probe)
+        imu, probes, escs = build_devices(cfg, ctx, twins)
+        estimator = WindEstimator(models, cfg.estimator)
+        ff = feedforward_for(cfg.plant)
+        injector = FaultInjector(twins, [p.name for p in cfg.probe], world)
 
-    def dry_run_command(name: str, cmd: Any, t_s: float) -> str:
-        if name == "fault":
-            return injector.apply(t_s, cmd.device, cmd.kind, cmd.value, cmd.duration_s)
-        world.add_gust(t_s, cmd.amplitude_m_s, cmd.duration_s, cmd.direction_W)
-        return f"gust {cmd.amplitude_m_s:g} m/s for {cmd.duration_s:g} s"
+        def dry_run_command(name: str, cmd: Any, t_s: float) -> str:
+            if name == "fault":
+                return injector.apply(t_s, cmd.device, cmd.kind, cmd.value, cmd.duration_s)
+            world.add_gust(t_s, cmd.amplitude_m_s, cmd.duration_s, cmd.direction_W)
+            return f"gust {cmd.amplitude_m_s:g} m/s for {cmd.duration_s:g} s"
 
-    loop = Loop(
-        cfg,
-        imu,
-        probes,
-        escs,
-        clock=clock,
-        sink=sink,
-        wind=estimator,
-        feedforward=ff,
-        truth_wind_B=world.relative_wind_B,
-        dry_run=dry_run_command,
-    )
-    injector.loop = loop
-    supervisor = loop.supervisor
-    loop.set_time_origin(n_warm * dt_ns)
-    loop.flush_every = 32
-    n_ticks = max(1, round(duration_s * cfg.loop.rate_hz))
-    sub = cfg.sim.substeps
-    h = dt_ns * 1e-9 / sub
-    # Zero the probes on the warm-up window (motors stopped, wind tunnel off), as
-    # `rig calibrate probes` does on the physical stand.
-    zero = ZeroCalibrator(len(models), replace(cfg.estimator, zero_window_s=0.8 * cfg.sim.warmup_s))
+        loop = Loop(
+            cfg,
+            imu,
+            probes,
+            escs,
+            clock=clock,
+            sink=sink,
+            wind=estimator,
+            feedforward=ff,
+            truth_wind_B=world.relative_wind_B,
+            dry_run=dry_run_command,
+        )
+        injector.loop = loop
+        supervisor = loop.supervisor
+        loop.set_time_origin(n_warm * dt_ns)
+        loop.flush_every = 32
+        n_ticks = max(1, round(duration_s * cfg.loop.rate_hz))
+        sub = cfg.sim.substeps
+        h = dt_ns * 1e-9 / sub
+        # Zero the probes on the warm-up window (motors stopped, wind tunnel off), as
+        # `rig calibrate probes` does on the physical stand.
+        zero_cfg = replace(cfg.estimator, zero_window_s=0.8 * cfg.sim.warmup_s)
+        zero = ZeroCalibrator(len(models), zero_cfg)
+    except BaseException:
+        _discard(sink, log_path)
+        raise
 
     async def step() -> None:
         # Twins first (frames that are due go on the wire), then the tick reads them; the

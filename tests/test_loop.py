@@ -16,6 +16,7 @@ from rig.config import RigConfig, SimConfig
 from rig.dryrun import run_lockstep
 from rig.logio import iter_messages, read_metadata
 from sim.stand import InitialCondition
+from sim.wind import CsvWindConfig, WindConfig, WindDataError
 
 
 def _cfg(**controller: object) -> RigConfig:
@@ -79,6 +80,19 @@ async def test_log_has_one_message_per_tick_per_channel(tmp_path: Path) -> None:
     meta = read_metadata(log)
     assert meta["flowrig"]["mode"] == "lockstep"
     assert json.loads(meta["config"]["json"])["controller"]["k_R"] == 400.0
+
+
+async def test_a_run_that_fails_before_its_first_tick_leaves_no_log(tmp_path: Path) -> None:
+    # The I/O process is started before the stand is built (its start overlaps the build);
+    # when the build fails, the sink is closed and its empty log removed.
+    import multiprocessing
+
+    log = tmp_path / "never.mcap"
+    cfg = replace(_cfg(), wind=WindConfig(csv=CsvWindConfig(path=str(tmp_path / "nope.csv"))))
+    with pytest.raises(WindDataError, match="file not found"):
+        await run_lockstep(cfg, 0.5, log)
+    assert not log.exists()
+    assert not [p for p in multiprocessing.active_children() if p.name == "flowrig-io"]
 
 
 async def test_lockstep_is_deterministic(tmp_path: Path) -> None:
