@@ -216,6 +216,8 @@ class ProcessSink:
         self._cmd_buf = bytearray()
         self._topics: dict[tuple[str, type[Any]], int] = {}
         self._getters: dict[type[Any], Callable[[Any], Any]] = {}
+        # The last class put on each topic, with its id and getter: one lookup per message.
+        self._last: dict[str, tuple[type[Any], int, Callable[[Any], Any]]] = {}
         self._batch: list[Any] = []
         self._pending = bytearray()
         self._dropped = 0
@@ -245,16 +247,24 @@ class ProcessSink:
         return self._proc.pid
 
     def put(self, topic: str, msg: Any, t_ns: int) -> None:
-        cls = type(msg)
+        last = self._last.get(topic)
+        if last is None or last[0] is not type(msg):
+            last = self._declare(topic, type(msg))
+        self._batch.append((last[1], t_ns, last[2](msg)))
+
+    def _declare(self, topic: str, cls: type[Any]) -> tuple[type[Any], int, Callable[[Any], Any]]:
+        """The id and getter of (topic, class), declared to the I/O process the first time."""
         key = (topic, cls)
         tid = self._topics.get(key)
         if tid is None:
             tid = len(self._topics)
             self._topics[key] = tid
-            names = tuple(f.name for f in dataclasses.fields(msg))
+            names = tuple(f.name for f in dataclasses.fields(cls))
             self._getters[cls] = operator.attrgetter(*names)
             self._batch.append((REC_DECLARE, tid, topic, _class_path(cls)))
-        self._batch.append((tid, t_ns, self._getters[cls](msg)))
+        last = (cls, tid, self._getters[cls])
+        self._last[topic] = last
+        return last
 
     def flush(self) -> None:
         """Send this tick's batch (a dead recorder's batches are dropped and counted)."""

@@ -220,11 +220,13 @@ class Stand:
     def relative_wind_B(self) -> tuple[float, float, float]:
         """Air velocity relative to the pivot, body frame (m/s): Rᵀ w_W (the pivot is fixed)."""
         wx, wy, wz = self.wind_W()
-        R = self.state.R
+        # On Python floats (one tolist, not nine numpy scalar reads): the same operations in
+        # the same order, so the same numbers; 3.0 -> 1.5 us a call.
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self.state.R.tolist()
         return (
-            float(R[0, 0] * wx + R[1, 0] * wy + R[2, 0] * wz),
-            float(R[0, 1] * wx + R[1, 1] * wy + R[2, 1] * wz),
-            float(R[0, 2] * wx + R[1, 2] * wy + R[2, 2] * wz),
+            float(r00 * wx + r10 * wy + r20 * wz),
+            float(r01 * wx + r11 * wy + r21 * wz),
+            float(r02 * wx + r12 * wy + r22 * wz),
         )
 
     def _update_thrust(self, dt: float) -> tuple[float, float, float]:
