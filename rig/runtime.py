@@ -95,7 +95,8 @@ class SummaryTracker:
         self._buf = array("d")  # the errors not yet spooled
         self._spool: IO[bytes] | None = None
         self._spooled = 0  # errors in the spool file
-        self._settle_s = 0.0
+        self._settle_s: float | None = None  # back inside the band (None: never outside)
+        self._t_first = 0.0  # the first controlled tick: where settling starts
         self._outside = False
         self._closed_steady: float | None = None
 
@@ -121,9 +122,16 @@ class SummaryTracker:
         return sum(tail) / len(tail)
 
     def settle_time_s(self) -> float:
-        """Time after which the error stays inside the band: the time of the first tick back
-        inside it after the last tick outside (0 if never outside, inf if still outside)."""
-        return math.inf if self._outside else self._settle_s
+        """Time after which the error stays inside the band, from the first controlled tick:
+        to the first tick back inside it after the last tick outside (0 if never outside, inf
+        if still outside). A lockstep run's first controlled tick is its t = 0 (the release);
+        a live run's comes when the controller is given the motors, however long after the
+        session started."""
+        if self._outside:
+            return math.inf
+        if self._settle_s is None:
+            return 0.0
+        return self._settle_s - self._t_first
 
     @property
     def kept_bytes(self) -> int:
@@ -134,6 +142,8 @@ class SummaryTracker:
         """One controlled tick's error (``update`` calls this; reports feed logged series)."""
         self.ticks += 1
         e = error_deg
+        if self.ticks == 1:
+            self._t_first = t_s
         if self._outside:
             self._settle_s = t_s
             self._outside = False
