@@ -24,7 +24,10 @@ FloatArray = np.ndarray[Any, np.dtype[np.float64]]
 
 @dataclass(frozen=True, slots=True)
 class RunData:
-    """The controlled part (mode ACTIVE) of one run, as arrays."""
+    """The controlled part (mode ACTIVE) of one run, as arrays. Times count from the first
+    controlled tick (``t0_s`` in the log's time), so that runs overlay where their controllers
+    took over: a lockstep run's t = 0 already is that tick; a live run's comes some time after
+    its session started, when the operator (or the dry run's autopilot) gave the motors over."""
 
     name: str
     path: str
@@ -42,6 +45,8 @@ class RunData:
     nominal_thrust_N: float
     max_thrust_N: float
     events: tuple[dict[str, Any], ...]
+    t0_s: float = 0.0
+    """The log time of the first controlled tick (events keep the log's times)."""
 
 
 def load_run(path: str | Path, name: str | None = None) -> RunData:
@@ -90,10 +95,11 @@ def load_run(path: str | Path, name: str | None = None) -> RunData:
             a = a.reshape(0, cols)
         return a
 
+    t0 = float(t[0])
     return RunData(
         name=name or p.stem,
         path=str(p),
-        t_s=arr(t[:n]),
+        t_s=arr(t[:n]) - t0,
         psi=arr(psi[:n]),
         error_deg=arr(err[:n]),
         thrust_N=arr(thr[:n], 4),
@@ -101,12 +107,13 @@ def load_run(path: str | Path, name: str | None = None) -> RunData:
         saturated=np.asarray(sat[:n], dtype=bool).reshape(-1, 4),
         lemma1_slack_N=arr(l1[:n]),
         prop2_slack_N=arr(p2[:n]),
-        wind_t_s=arr(wt),
+        wind_t_s=arr(wt) - t0,
         wind_est_B=arr(we, 3),
         wind_true_B=arr(wtrue, 3),
         nominal_thrust_N=float(T0),
         max_thrust_N=float(Tmax),
         events=tuple(events),
+        t0_s=t0,
     )
 
 
@@ -131,8 +138,11 @@ def summarize(run: RunData) -> dict[str, Any]:
         "min_prop2_slack_N": float(run.prop2_slack_N.min()),
         "rms_wind_error_m_s": None,
     }
-    if len(run.wind_t_s) and np.isfinite(run.wind_true_B).all():
-        e = run.wind_est_B[:, :2] - run.wind_true_B[:, :2]  # in-plane: what the probes see
+    # Over the ticks that have the truth: all of a lockstep run's, nearly all of a real-time
+    # dry run's (its twin's truth reads NaN while stale), none on hardware.
+    known = np.isfinite(run.wind_true_B).all(axis=1) if len(run.wind_t_s) else np.zeros(0, bool)
+    if known.any():
+        e = run.wind_est_B[known, :2] - run.wind_true_B[known, :2]  # in-plane: the probes' view
         out["rms_wind_error_m_s"] = float(np.sqrt((e * e).sum(axis=1).mean()))
     return out
 
@@ -201,7 +211,7 @@ def plot_runs(runs: Sequence[RunData], out_dir: Path, prefix: str = "") -> list[
                 if not len(r.wind_t_s):
                     continue
                 ax.plot(r.wind_t_s, r.wind_est_B[:, i], label=f"{r.name} estimate", lw=1.0)
-                if not drawn_truth and np.isfinite(r.wind_true_B[:, i]).all():
+                if not drawn_truth and np.isfinite(r.wind_true_B[:, i]).any():
                     ax.plot(r.wind_t_s, r.wind_true_B[:, i], "k--", lw=1.0, label="true")
                     drawn_truth = True
             ax.set_ylabel(f"wind b{i + 1} [m/s]")

@@ -44,6 +44,26 @@ def test_summary_matches_the_log(gust_log: Path) -> None:
     assert s["time_saturated_s"] >= 0.0 and s["duration_s"] == pytest.approx(2.0, abs=2e-3)
 
 
+def test_wind_error_over_the_ticks_that_have_the_truth(gust_log: Path) -> None:
+    """A real-time dry run's truth has gaps (NaN while the twin's value is stale): the RMS
+    error is over the other ticks; a run with no truth at all (hardware) has none."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    run = load_run(gust_log)
+    full = summarize(run)["rms_wind_error_m_s"]
+    gappy = run.wind_true_B.copy()
+    gappy[::50] = np.nan
+    known = np.isfinite(gappy).all(axis=1)
+    e = run.wind_est_B[known, :2] - run.wind_true_B[known, :2]
+    part = summarize(replace(run, wind_true_B=gappy))["rms_wind_error_m_s"]
+    assert part == pytest.approx(float(np.sqrt((e * e).sum(axis=1).mean())), rel=1e-12)
+    assert part != full and part == pytest.approx(full, rel=0.1)
+    none = summarize(replace(run, wind_true_B=np.full_like(gappy, np.nan)))
+    assert none["rms_wind_error_m_s"] is None
+
+
 def test_report_writes_figures_and_overlays(gust_log: Path, tmp_path: Path) -> None:
     res = report([gust_log, gust_log], tmp_path / "out")
     names = {Path(f).name for f in res["figures"]}
