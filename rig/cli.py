@@ -89,6 +89,12 @@ def build_parser() -> argparse.ArgumentParser:
         "twin", help="(for rig sim --realtime) the simulated stand behind a pty and SLCAN"
     )
     _common(p)
+    p.add_argument(
+        "--truth-fd",
+        type=int,
+        metavar="FD",
+        help="send the true wind on this datagram socket (rig sim --realtime)",
+    )
     p.set_defaults(func=cmd_twin)
 
     p = sub.add_parser("model", help="evaluate the stand's models")
@@ -723,7 +729,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 def cmd_twin(args: argparse.Namespace) -> int:
     from rig.session import twin_main
 
-    return twin_main(args.config)
+    return twin_main(args.config, args.truth_fd)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

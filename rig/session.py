@@ -15,10 +15,12 @@ import contextlib
 import json
 import math
 import signal
+import socket
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -46,6 +48,7 @@ from rig.preflight import preflight
 from rig.rt import apply_realtime_priority, quiet_collector, twin_priority
 from rig.runtime import Loop, build_devices
 from rig.supervisor import Mode
+from sim.truth import TruthSender, truth_pair
 
 REALTIME_TWIN_IMU_TIMEOUT_S = 0.02
 
@@ -54,15 +57,18 @@ class _ReleasableStand:
     """The stand seen by the twin thread; ``release()`` from another thread takes effect at
     the start of the thread's next step (the stand is only ever touched by one thread)."""
 
-    def __init__(self, stand: Any) -> None:
+    def __init__(self, stand: Any, truth: TruthSender | None = None) -> None:
         self._stand = stand
         self.release_requested = False
+        self._truth = truth
 
     def advance(self, dt: float) -> None:
         if self.release_requested:
             self.release_requested = False
             self._stand.release()
         self._stand.advance(dt)
+        if self._truth is not None:
+            self._truth.write(self._stand.relative_wind_B())
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._stand, name)
@@ -91,11 +97,13 @@ def _serve_twin_commands(
     stop.set()
 
 
-def twin_main(config: str | None) -> int:
+def twin_main(config: str | None, truth_fd: int | None = None) -> int:
     """`rig twin`: the simulated stand in real time behind a pty (VN-100) and SLCAN (CAN).
 
     Prints one JSON line {"imu_port", "can_channel"} when ready, then serves until stdin
-    closes or SIGTERM. The line ``release`` on stdin lets the held stand go (t = 0).
+    closes or SIGTERM. The line ``release`` on stdin lets the held stand go (t = 0). With
+    ``truth_fd`` (a datagram socket from the rig process, sim.truth) the stand's true relative
+    wind is sent there after every step.
     """
     from sim.wind import build_wind
 
@@ -114,7 +122,8 @@ def twin_main(config: str | None) -> int:
     root = np.random.default_rng(cfg.sim.seed)
     g_world, g_wind, g_dev = root.spawn(3)
     wind = build_wind(cfg.wind, g_wind, 600.0, 1.0 / cfg.loop.rate_hz)
-    world = _ReleasableStand(build_stand(cfg, g_world, wind))
+    truth_out = TruthSender.from_fd(truth_fd) if truth_fd is not None else None
+    world = _ReleasableStand(build_stand(cfg, g_world, wind), truth_out)
     twins = build_twins(cfg, world, MonotonicClock(), g_dev, slcan=True)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -135,18 +144,29 @@ def twin_main(config: str | None) -> int:
                 pass
     finally:
         twins.close()
+        if truth_out is not None:
+            truth_out.close()
     return 0
 
 
 class TwinProcess:
     """A `rig twin` child process and the device configuration that reaches it."""
 
-    def __init__(self, config: str | None) -> None:
+    def __init__(self, config: str | None, truth: socket.socket | None = None) -> None:
         cmd = [sys.executable, "-m", "rig", "twin"]
         if config:
             cmd += ["--config", config]
+        fds: tuple[int, ...] = ()
+        if truth is not None:
+            fds = (truth.fileno(),)
+            cmd += ["--truth-fd", str(fds[0])]
         self.proc = subprocess.Popen(
-            cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, start_new_session=True
+            cmd,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+            pass_fds=fds,
         )
         assert self.proc.stdout is not None
         line = self.proc.stdout.readline()
@@ -269,7 +289,14 @@ class AutoPilot:
 class Session:
     """The devices, the loop and the sink of a live run."""
 
-    def __init__(self, cfg: RigConfig, log_path: Path | None, *, dry_run: bool) -> None:
+    def __init__(
+        self,
+        cfg: RigConfig,
+        log_path: Path | None,
+        *,
+        dry_run: bool,
+        truth_wind_B: Callable[[], tuple[float, float, float]] | None = None,
+    ) -> None:
         self.cfg = cfg
         self.dry_run = dry_run
         # Threads started from here on inherit it; the I/O process resets itself to ordinary.
@@ -293,6 +320,7 @@ class Session:
             wind=self.estimator,
             feedforward=feedforward_for(cfg.plant),
             preflight=self.preflight,
+            truth_wind_B=truth_wind_B,
         )
         self.supervisor = self.loop.supervisor
         self.loop.set_time_origin(self.clock.now_ns())
@@ -361,7 +389,16 @@ async def realtime_dry_run(
 ) -> tuple[LiveResult, Loop]:
     """`rig sim --realtime`: the twin process + the hardware path, operated automatically."""
     stand_class(cfg)  # a plant core the twin process cannot load is a ConfigError here
-    twin = TwinProcess(config_path)
+    # The twin sends the stand's true wind, logged beside the estimate as in lockstep runs
+    # (sim.truth).
+    truth, theirs = truth_pair()
+    try:
+        twin = TwinProcess(config_path, theirs)
+    except BaseException:
+        truth.close()
+        raise
+    finally:
+        theirs.close()  # the twin has its own copy
     try:
         # The twin is a Python process sharing the host's cores, not a VN-100 with its own
         # clock: its frames can be a few milliseconds late when the machine is busy. A real-time
@@ -372,7 +409,7 @@ async def realtime_dry_run(
             imu_timeout_s=max(cfg.supervisor.imu_timeout_s, REALTIME_TWIN_IMU_TIMEOUT_S),
         )
         live_cfg = replace(cfg, devices=twin.devices(cfg), supervisor=sup)
-        session = Session(live_cfg, log_path, dry_run=True)
+        session = Session(live_cfg, log_path, dry_run=True, truth_wind_B=truth.read)
         session.loop.dry_run = twin.dry_run_command
         runner = session.runner()
         runner.on_tick = AutoPilot(session, duration_s, max(1.0, cfg.sim.warmup_s), twin.release)
@@ -380,6 +417,7 @@ async def realtime_dry_run(
         return res, session.loop
     finally:
         twin.close()
+        truth.close()
 
 
 def run_hardware(cfg: RigConfig, log_path: Path | None) -> LiveResult:
