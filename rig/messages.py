@@ -191,20 +191,6 @@ class CalibrationMsg:
     source: str
 
 
-@record
-class TruthMsg:
-    """Dry runs only: the simulated stand's true state."""
-
-    TOPIC: ClassVar[str] = "truth"
-    t_s: float
-    quaternion_xyzw: tuple[float, float, float, float]
-    omega_B_rad_s: tuple[float, float, float]
-    wind_W_m_s: tuple[float, float, float]
-    rotor_speed_rad_s: tuple[float, float, float, float]
-    thrust_N: tuple[float, float, float, float]
-    M_aero_Nm: tuple[float, float, float]
-
-
 MESSAGE_TYPES: tuple[type[Any], ...] = (
     StateMsg,
     ControlMsg,
@@ -217,7 +203,6 @@ MESSAGE_TYPES: tuple[type[Any], ...] = (
     CalibrationMsg,
     SerialBytesMsg,
     CanFrameMsg,
-    TruthMsg,
 )
 
 
