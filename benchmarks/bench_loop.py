@@ -1,10 +1,13 @@
 """The control loop: one tick of estimator + controller + allocation, lockstep dry runs with the
-in-memory and the wire-level twins, a re-run of a log, and the report of a 60 s log."""
+in-memory and the wire-level twins (in this process, and `rig sim` in a new one as it is run),
+a re-run of a log, and the report of a 60 s log."""
 
 from __future__ import annotations
 
 import asyncio
+import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -81,7 +84,56 @@ def bench_lockstep(duration_s: float = 10.0) -> tuple[list[str], Path]:
                 f" {s.ticks / s.wall_s:9,.0f} ticks/s  {s.realtime_factor:6.1f}x real time"
                 f"  (target 10x)"
             )
+    lines += _fresh_process_lines(duration_s, tmp)
     return lines, keep
+
+
+# The fastest configuration: the in-memory twins and the compiled plant (numba).
+_FAST_TOML = """
+[sim]
+plant_core = "compiled"
+[devices.imu]
+driver = "memory"
+[devices.probes]
+driver = "memory"
+[devices.escs]
+driver = "memory"
+"""
+
+
+def _fresh_process_lines(duration_s: float, tmp: Path, repeats: int = 3) -> list[str]:
+    """`rig sim` as it is run, a new process each time (its I/O process starts while the stand
+    is built), on the in-memory twins with the compiled plant, without and with a log; the
+    median of ``repeats`` runs, alternating."""
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return ["rig sim, memory twins + compiled plant: not measured (no numba)"]
+    cfg = tmp / "fast.toml"
+    cfg.write_text(_FAST_TOML)
+    got: dict[bool, list[float]] = {False: [], True: []}
+    for _ in range(repeats):
+        for rec in (False, True):
+            where = ["--log", str(tmp / "fast.mcap")] if rec else ["--no-log"]
+            cmd = [sys.executable, "-m", "rig", "sim", "--config", str(cfg), "--json"]
+            p = subprocess.run(
+                [*cmd, "--duration", f"{duration_s:g}", *where],
+                capture_output=True,
+                text=True,
+                cwd=tmp,
+                check=False,
+            )
+            if p.returncode != 0:
+                return [
+                    f"rig sim, memory twins + compiled plant: failed ({p.stderr.strip()[-200:]})"
+                ]
+            got[rec].append(json.loads(p.stdout.strip().splitlines()[-1])["realtime_factor"])
+    return [
+        f"rig sim (a new process), memory twins + compiled plant,"
+        f" {'MCAP log' if rec else 'no log':<8} {statistics.median(got[rec]):6.1f}x real time"
+        f"  (median of {repeats}; target 10x)"
+        for rec in (False, True)
+    ]
 
 
 def bench_rerun_and_report(log: Path) -> list[str]:
