@@ -154,6 +154,9 @@ def bench_rerun_and_report(log: Path) -> list[str]:
         ("no new log, via Loop", dict(out=None, fast=False)),
         ("new log, via Loop", dict(out=new, fast=False)),
     )
+    # Untimed first: on a fresh install numba compiles the kernels of a new log on first use
+    # (a few seconds, once; its cache keeps them), which is not what a re-run costs.
+    asyncio.run(rerun(log, out=new))
     for label, kw in runs:
         r = asyncio.run(rerun(log, **kw))
         n = r.ticks / 800
