@@ -81,9 +81,7 @@ class TruthReceiver:
         while True:
             try:
                 n = recv_into(buf)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:
+            except OSError:  # nothing more (BlockingIOError), or the twin's end is gone
                 break
             if n == _VALUE.size:
                 t, wx, wy, wz = _VALUE.unpack_from(buf)
