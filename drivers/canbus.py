@@ -375,6 +375,11 @@ class CanBusPool:
 
                         time.sleep(config.open_delay_s)
                     bus: can.BusABC = FastSlcanBus(config.channel, config.bitrate)
+                elif config.interface == "virtual":
+                    # python-can's virtual bus, with a cheaper copy of each frame
+                    from drivers.virtualcan import FastVirtualBus
+
+                    bus = FastVirtualBus(channel=config.channel, bitrate=config.bitrate)
                 else:
                     bus = can.Bus(**kwargs)
             except Exception as err:  # vendor backends raise anything: CanError, OSError, ...

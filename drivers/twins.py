@@ -80,6 +80,7 @@ from drivers.vectornav.driver import TWIN, VectorNavImu
 from drivers.vectornav.emulator import Vn100Emulator, Vn100Faults, VnSample
 from drivers.vectornav.protocol import IMU_RATE_HZ
 from drivers.vectornav.pty import PtyLink, Vn100PtyTwin
+from drivers.virtualcan import FastVirtualBus
 
 __all__ = [
     "AirDataNodeTwin",
@@ -427,8 +428,7 @@ class WireTwins:
     ) -> None:
         fc = self.fault_config
         self.channel = channel
-        self._bus = can.Bus(
-            interface="virtual",
+        self._bus = FastVirtualBus(
             channel=channel,
             receive_own_messages=False,
             preserve_timestamps=True,  # frames carry the injected clock's time
@@ -464,9 +464,7 @@ class WireTwins:
             self.esc_bank = EscBankTwin(escs, self.world)
             self.esc_options = dataclasses.replace(eo, interface="virtual", channel=channel)
         if slcan:
-            self._slcan_bus = can.Bus(
-                interface="virtual", channel=channel, receive_own_messages=False
-            )
+            self._slcan_bus = FastVirtualBus(channel=channel, receive_own_messages=False)
             self.slcan = SlcanPtyBridge(self._slcan_bus)
             self.slcan.start()
 
