@@ -9,8 +9,8 @@ bytearray: Message keeps a bytearray it is given, so it gets bytes). Nothing els
 same channels (buses of both classes on one channel see each other), queues, timestamps and
 flags.
 
-A lockstep dry run on the wire twins (no log, 5 s, 4 pairs) went from 2.71-2.83x to 3.04-3.15x
-real time with this copy in place of deepcopy.
+``rig sim`` on the wire twins, 10 s without a log, 4 pairs against VirtualBus: 3.47-3.57 s ->
+3.10-3.36 s.
 """
 
 from __future__ import annotations

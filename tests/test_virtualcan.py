@@ -135,3 +135,22 @@ def test_a_full_receiver_is_an_error_as_on_the_virtual_bus(channel: str) -> None
                 tx.shutdown()
     finally:
         full.shutdown()
+
+
+def test_polls_of_an_empty_and_a_closed_bus_as_on_the_virtual_bus(channel: str) -> None:
+    for cls in (VirtualBus, FastVirtualBus):
+        rx, tx = cls(channel=channel), VirtualBus(channel=channel)
+        try:
+            assert rx.recv(0) is None
+            tx.send(can.Message(arbitration_id=7))
+            r = rx.recv(0)
+            assert r is not None and r.arbitration_id == 7
+            assert rx.recv(0) is None
+            tx.send(can.Message(arbitration_id=8))
+            r = rx.recv(0.5)  # a wait still waits for the queue
+            assert r is not None and r.arbitration_id == 8
+        finally:
+            tx.shutdown()
+        rx.shutdown()
+        with pytest.raises(can.CanOperationError):
+            rx.recv(0)
