@@ -49,39 +49,61 @@ class RunData:
     """The log time of the first controlled tick (events keep the log's times)."""
 
 
-def load_run(path: str | Path, name: str | None = None) -> RunData:
-    """Read a flowrig log into arrays (works on truncated logs too)."""
+class _Span:
+    """One ACTIVE span's series, as they are read."""
+
+    def __init__(self) -> None:
+        self.t: list[float] = []
+        self.psi: list[float] = []
+        self.err: list[float] = []
+        self.thr: list[Any] = []
+        self.dem: list[Any] = []
+        self.sat: list[Any] = []
+        self.l1: list[float] = []
+        self.p2: list[float] = []
+        self.wt: list[float] = []
+        self.we: list[Any] = []
+        self.wtrue: list[Any] = []
+
+
+def load_runs(path: str | Path, name: str | None = None) -> list[RunData]:
+    """Read a flowrig log into arrays, one :class:`RunData` per span of ACTIVE ticks (works on
+    truncated logs too). A dry run has one span; a session on the stand has one per ``go``
+    (an ``idle`` or a stop ends it), and each is its own run: named ``NAME #k`` when there are
+    several, its times and its settle time from its own first controlled tick."""
     p = Path(path)
-    t, psi, err = [], [], []
-    thr, dem, sat, l1, p2 = [], [], [], [], []
-    wt, we, wtrue = [], [], []
+    spans: list[_Span] = []
+    cur: _Span | None = None
     events = []
-    active = False
     for m in iter_messages(p, ["state", "control", "wind", "events"]):
         d = m.data
         if m.topic == "state":
-            active = d["mode"] == "ACTIVE"
-            if active:
-                t.append(d["t_s"])
-                psi.append(d["psi"])
-                err.append(d["error_angle_deg"])
+            if d["mode"] == "ACTIVE":
+                if cur is None:
+                    cur = _Span()
+                    spans.append(cur)
+                cur.t.append(d["t_s"])
+                cur.psi.append(d["psi"])
+                cur.err.append(d["error_angle_deg"])
+            else:
+                cur = None
         elif m.topic == "control":
-            if active:
-                thr.append(d["thrust_cmd_N"])
-                dem.append(d["thrust_demand_N"])
-                sat.append(d["saturated"])
-                l1.append(d["lemma1_slack_N"])
-                p2.append(d["prop2_slack_N"])
+            if cur is not None:
+                cur.thr.append(d["thrust_cmd_N"])
+                cur.dem.append(d["thrust_demand_N"])
+                cur.sat.append(d["saturated"])
+                cur.l1.append(d["lemma1_slack_N"])
+                cur.p2.append(d["prop2_slack_N"])
         elif m.topic == "wind":
-            if active:
-                wt.append(d["t_s"])
-                we.append(d["wind_B_m_s"])
-                wtrue.append([math.nan if v is None else v for v in d["true_wind_B_m_s"]])
+            if cur is not None:
+                cur.wt.append(d["t_s"])
+                cur.we.append(d["wind_B_m_s"])
+                cur.wtrue.append([math.nan if v is None else v for v in d["true_wind_B_m_s"]])
         elif m.topic == "events":
             events.append(d)
-    if not t:
+    spans = [s for s in spans if min(len(s.t), len(s.thr)) > 0]
+    if not spans:
         raise LogError(f"{p}: no controlled (ACTIVE) ticks in this log")
-    n = min(len(t), len(thr))
     T0, Tmax = 1.3, 2.4
     try:
         cfg = json.loads(read_metadata(p)["config"]["json"])
@@ -95,26 +117,38 @@ def load_run(path: str | Path, name: str | None = None) -> RunData:
             a = a.reshape(0, cols)
         return a
 
-    t0 = float(t[0])
-    return RunData(
-        name=name or p.stem,
-        path=str(p),
-        t_s=arr(t[:n]) - t0,
-        psi=arr(psi[:n]),
-        error_deg=arr(err[:n]),
-        thrust_N=arr(thr[:n], 4),
-        thrust_demand_N=arr(dem[:n], 4),
-        saturated=np.asarray(sat[:n], dtype=bool).reshape(-1, 4),
-        lemma1_slack_N=arr(l1[:n]),
-        prop2_slack_N=arr(p2[:n]),
-        wind_t_s=arr(wt) - t0,
-        wind_est_B=arr(we, 3),
-        wind_true_B=arr(wtrue, 3),
-        nominal_thrust_N=float(T0),
-        max_thrust_N=float(Tmax),
-        events=tuple(events),
-        t0_s=t0,
-    )
+    base = name or p.stem
+    runs = []
+    for k, sp in enumerate(spans, 1):
+        n = min(len(sp.t), len(sp.thr))
+        t0 = float(sp.t[0])
+        runs.append(
+            RunData(
+                name=base if len(spans) == 1 else f"{base} #{k}",
+                path=str(p),
+                t_s=arr(sp.t[:n]) - t0,
+                psi=arr(sp.psi[:n]),
+                error_deg=arr(sp.err[:n]),
+                thrust_N=arr(sp.thr[:n], 4),
+                thrust_demand_N=arr(sp.dem[:n], 4),
+                saturated=np.asarray(sp.sat[:n], dtype=bool).reshape(-1, 4),
+                lemma1_slack_N=arr(sp.l1[:n]),
+                prop2_slack_N=arr(sp.p2[:n]),
+                wind_t_s=arr(sp.wt) - t0,
+                wind_est_B=arr(sp.we, 3),
+                wind_true_B=arr(sp.wtrue, 3),
+                nominal_thrust_N=float(T0),
+                max_thrust_N=float(Tmax),
+                events=tuple(events),
+                t0_s=t0,
+            )
+        )
+    return runs
+
+
+def load_run(path: str | Path, name: str | None = None) -> RunData:
+    """The first span of ACTIVE ticks of a log (:func:`load_runs`); a dry run has only one."""
+    return load_runs(path, name)[0]
 
 
 def summarize(run: RunData) -> dict[str, Any]:
@@ -254,7 +288,7 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
 
 def report(logs: Sequence[str | Path], out_dir: Path) -> dict[str, Any]:
     """Figures and summary of ``logs`` in ``out_dir``: returns the summary (also summary.json)."""
-    runs = [load_run(p) for p in logs]
+    runs = [r for p in logs for r in load_runs(p)]
     rows = [summarize(r) for r in runs]
     figs = plot_runs(runs, out_dir)
     result = {"runs": rows, "figures": [str(f) for f in figs]}

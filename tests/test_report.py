@@ -64,6 +64,66 @@ def test_wind_error_over_the_ticks_that_have_the_truth(gust_log: Path) -> None:
     assert none["rms_wind_error_m_s"] is None
 
 
+def _two_go_log(path: Path) -> None:
+    """A session with two ``go``s: ACTIVE for 0.5 s from t = 0.2 s and from t = 1.5 s, ARMED in
+    between and after; each time the error starts at 10 deg and decays with 0.1 s."""
+    from rig.messages import ControlMsg, StateMsg, WindMsg
+    from rig.recorder import Recorder
+
+    dt = 1.25e-3
+    z3, q = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)
+    rec = Recorder(path)
+    try:
+        for k in range(2000):
+            t = k * dt
+            starts = [s for s in (0.2, 1.5) if s - 1e-9 <= t < s + 0.5 - 1e-9]
+            mode = "ACTIVE" if starts else "ARMED"
+            err = 10.0 * math.exp(-(t - starts[0]) / 0.1) if starts else 0.0
+            t_ns = round(t * 1e9)
+            rec.write("state", StateMsg(t, k, q, z3, q, z3, z3, err / 100, err, mode), t_ns)
+            rec.write(
+                "control",
+                ControlMsg(
+                    t,
+                    k,
+                    (1.3,) * 4,
+                    (1.3,) * 4,
+                    (False,) * 4,
+                    z3,
+                    z3,
+                    z3,
+                    z3,
+                    1.0,
+                    1.0,
+                    z3,
+                    "clip",
+                    True,
+                    (1.3,) * 4,
+                    100.0,
+                ),
+                t_ns,
+            )
+            rec.write("wind", WindMsg(t, k, z3, z3, "ok", 4, 0, z3), t_ns)
+    finally:
+        rec.close()
+
+
+def test_each_go_of_a_session_is_its_own_run(tmp_path: Path) -> None:
+    from rig.report import load_runs
+
+    log = tmp_path / "session.mcap"
+    _two_go_log(log)
+    runs = load_runs(log)
+    assert [r.name for r in runs] == ["session #1", "session #2"]
+    assert [r.t0_s for r in runs] == pytest.approx([0.2, 1.5], abs=1e-9)
+    assert [len(r.t_s) for r in runs] == [400, 400] and all(r.t_s[0] == 0.0 for r in runs)
+    # 10 exp(-t / 0.1) < 0.1 deg from t = 0.1 ln 100 = 0.4605 s: the next tick, 0.46125 s
+    settle = [summarize(r)["settle_time_s"] for r in runs]
+    assert settle == pytest.approx([0.46125, 0.46125], abs=1e-6)
+    out = report([log], tmp_path / "rep")
+    assert [row["name"] for row in out["runs"]] == ["session #1", "session #2"]
+
+
 def test_report_writes_figures_and_overlays(gust_log: Path, tmp_path: Path) -> None:
     res = report([gust_log, gust_log], tmp_path / "out")
     names = {Path(f).name for f in res["figures"]}
