@@ -13,9 +13,12 @@ import sys
 import traceback
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from drivers.errors import ConfigError, RigError
+
+if TYPE_CHECKING:
+    from rig.runtime import SummaryTracker
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 
@@ -717,7 +720,30 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"rig run: ended ({res.reason}) in {res.final_mode} after {res.ticks} ticks",
         file=sys.stderr,
     )
+    if res.gos:
+        print(format_gos(res.gos, 1.0 / cfg.loop.rate_hz))
+    for go in res.gos:
+        go.close()
     return EXIT_OK
+
+
+def format_gos(gos: Sequence[SummaryTracker], dt_s: float) -> str:
+    """A table of a session's gos (:attr:`rig.runtime.Loop.gos`): each counted from its own
+    first controlled tick, as `rig report` counts the runs of the log."""
+    head = (
+        f"{'go':>3}  {'start [s]':>10}  {'length [s]':>10}  {'peak [deg]':>10}"
+        f"  {'steady [deg]':>12}  {'settle [s]':>11}  peak thrust [N]"
+    )
+    lines = [head]
+    for k, g in enumerate(gos, 1):
+        settle = g.settle_time_s()
+        shown = "not settled" if settle == float("inf") else f"{settle:.3f}"
+        thrust = ", ".join(f"{t:.3f}" for t in g.peak_thrust_N)
+        lines.append(
+            f"{k:>3}  {g.t_first_s:>10.3f}  {g.ticks * dt_s:>10.3f}  {g.peak_error_deg:>10.3f}"
+            f"  {g.steady_error_deg():>12.4f}  {shown:>11}  [{thrust}]"
+        )
+    return "\n".join(lines)
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:

@@ -27,7 +27,7 @@ from typing import Any
 from drivers.errors import DeviceTimeout, DriverIOError
 from drivers.samples import ImuSample
 from rig.commands import CommandReply, encode_reply
-from rig.runtime import Loop
+from rig.runtime import Loop, SummaryTracker
 
 
 @dataclass(slots=True)
@@ -37,6 +37,9 @@ class LiveResult:
     reason: str
     final_mode: str
     error: BaseException | None = None
+    gos: tuple[SummaryTracker, ...] = ()
+    """The figures of each go (:attr:`rig.runtime.Loop.gos`; none if the stand was never
+    ACTIVE)."""
 
 
 class LiveRunner:
@@ -297,6 +300,7 @@ class LiveRunner:
             reason=self._stop_reason or "stopped",
             final_mode=sup.mode.value,
             error=error,
+            gos=tuple(g for g in self.loop.gos if g.ticks),
         )
         if error is not None and not isinstance(error, (KeyboardInterrupt, asyncio.CancelledError)):
             raise error

@@ -134,6 +134,11 @@ class SummaryTracker:
         return self._settle_s - self._t_first
 
     @property
+    def t_first_s(self) -> float:
+        """Loop time of the first controlled tick (NaN before it)."""
+        return self._t_first if self.ticks else math.nan
+
+    @property
     def kept_bytes(self) -> int:
         """Bytes of per-tick data held in memory (at most IN_MEMORY errors)."""
         return len(self._buf) * self._buf.itemsize
@@ -402,6 +407,12 @@ class Loop:
         self.dt = 1.0 / cfg.loop.rate_hz
         self.cstate = ControllerState()
         self.summary = SummaryTracker()
+        """The figures of the current (or last) go: the span of ACTIVE ticks under way."""
+        self.gos: list[SummaryTracker] = [self.summary]
+        """The figures of each go of the session, one per span of ACTIVE ticks (as
+        :func:`rig.report.load_runs` splits a log), each counted from its own first
+        controlled tick; the last is :attr:`summary`."""
+        self._in_go = False
         self.stats = LoopStats(self.dt, window=800)
         self._seq = 0
         self._t0_ns: int | None = None
@@ -649,12 +660,23 @@ class Loop:
         self._seq += 1
         seq = self._seq
         state, control = self.tick_messages(imu, t_s, seq, w_meas, out, use_ff, cmd, t_cmd)
+        if (state.mode == "ACTIVE") is not self._in_go:
+            self._go_edge()
         self.summary.update(state, control)
         sink = self.sink
         if sink is None:
             self._pending_events.clear()
             return
         self.put_tick(sink, imu, t_s, seq, state, control, new_probes, new_esc, est)
+
+    def _go_edge(self) -> None:
+        """The stand was given to the controller, or taken from it: a new go begins with the
+        first ACTIVE tick after others (the figures of the one before stay in :attr:`gos`)."""
+        self._in_go = not self._in_go
+        if self._in_go and self.summary.ticks:
+            self.summary.close()
+            self.summary = SummaryTracker()
+            self.gos.append(self.summary)
 
     def _esc_telemetry(self) -> list[EscTelemetry]:
         """The ESC samples that arrived since the last tick, into the watchdog's state."""

@@ -7,6 +7,7 @@ import json
 import os
 import signal
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 from fakes import DirectImu, NoProbes, QueueImu, RecordingEscs
@@ -67,6 +68,55 @@ async def test_commands_arm_activate_and_the_motors_follow(direct: bool) -> None
     res = await run
     assert res.reason == "test"
     assert escs.sent[-1] == (0.0, 0.0, 0.0, 0.0)  # stopped on the way out
+
+
+async def test_each_go_of_a_session_has_its_own_figures(tmp_path: Path) -> None:
+    # Two gos with an idle gap between them: two sets of figures, the second counted from its
+    # own first controlled tick, the same as the report's runs of the session's log; and the
+    # table `rig run` prints at the end has a row for each.
+    from rig.cli import format_gos
+    from rig.dryrun import open_sink
+    from rig.report import load_runs, summarize
+
+    loop, imu, _escs = make(imu_timeout_s=1.0)
+    log = tmp_path / "two-gos.mcap"
+    sink = open_sink(loop.cfg, log, "run", block=True, inline=True)
+    assert sink is not None
+    loop.sink = sink
+    runner = LiveRunner(loop)
+    run = asyncio.create_task(runner.run(max_duration_s=5.0))
+    await _feed(imu, 5)
+    assert runner.handle_local("arm", b'{"confirm": true}').accepted
+    ticks_before = loop.summary.ticks
+    for _go in range(2):
+        assert runner.handle_local("activate", b"{}").accepted
+        await _feed(imu, 30)
+        assert runner.handle_local("idle", b"{}").accepted
+        await _feed(imu, 10)
+    runner.request_stop("test")
+    res = await run
+    sink.close()
+    assert ticks_before == 0
+    assert len(loop.gos) == 2 and loop.summary is loop.gos[1]
+    first, second = res.gos
+    assert first is loop.gos[0] and second is loop.gos[1]
+    assert first.ticks > 0 and second.ticks > 0
+    assert first.ticks + second.ticks < loop.stats.ticks  # the idle ticks count in neither
+    # the second go starts after the first's last tick and the idle gap
+    assert second.t_first_s > first.t_first_s + first.ticks * loop.dt
+    for g in res.gos:
+        assert 0.0 <= g.settle_time_s() <= g.ticks * loop.dt or g.settle_time_s() == float("inf")
+    table = format_gos(res.gos, loop.dt).splitlines()
+    assert len(table) == 3 and table[1].split()[0] == "1" and table[2].split()[0] == "2"
+    assert float(table[2].split()[1]) == pytest.approx(second.t_first_s, abs=1e-3)
+    runs = load_runs(log)
+    assert [r.name for r in runs] == ["two-gos #1", "two-gos #2"]
+    for g, r in zip(res.gos, runs, strict=True):
+        row = summarize(r)
+        assert row["ticks"] == g.ticks
+        assert row["peak_error_deg"] == g.peak_error_deg
+        assert row["steady_error_deg"] == pytest.approx(g.steady_error_deg(), rel=1e-12)
+        assert r.t0_s == g.t_first_s
 
 
 @BOTH_WAYS
