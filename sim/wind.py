@@ -36,7 +36,6 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.signal import lfilter
 
 FloatArray = NDArray[np.float64]
 
@@ -333,6 +332,10 @@ _P_CHOL = (math.sqrt(0.5), 0.25 / math.sqrt(0.5), math.sqrt(0.25 - 0.125))
 
 def _ar1(a: float, drive: FloatArray, x0: float) -> FloatArray:
     """x[1..n] of x[k+1] = a x[k] + drive[k], from x[0] = x0 (vectorised by lfilter)."""
+    # Imported here: scipy.signal takes 1.4 s to import, and only Dryden turbulence needs it,
+    # while every command that reads a configuration imports this module.
+    from scipy.signal import lfilter
+
     y, _ = lfilter([1.0], [1.0, -a], drive, zi=[a * x0])
     return np.asarray(y, dtype=np.float64)
 
