@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 from drivers.errors import ConfigError, RigError
 
 if TYPE_CHECKING:
-    from rig.runtime import SummaryTracker
+    from rig.summary import SummaryTracker
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 

@@ -27,7 +27,8 @@ from typing import Any
 from drivers.errors import DeviceTimeout, DriverIOError
 from drivers.samples import ImuSample
 from rig.commands import CommandReply, encode_reply
-from rig.runtime import Loop, SummaryTracker
+from rig.runtime import Loop
+from rig.summary import SummaryTracker
 
 
 @dataclass(slots=True)

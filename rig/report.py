@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from rig.logio import LogError, iter_messages, read_metadata
-from rig.runtime import SummaryTracker
+from rig.summary import SummaryTracker
 
 FloatArray = np.ndarray[Any, np.dtype[np.float64]]
 

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rig.runtime import SummaryTracker
+from rig.summary import SummaryTracker
 
 
 def reference(times: list[float], errors: list[float]) -> tuple[float, float]:
