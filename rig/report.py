@@ -199,7 +199,8 @@ def plot_runs(runs: Sequence[RunData], out_dir: Path, prefix: str = "") -> list[
     def save(fig: Any, name: str) -> None:
         path = out_dir / f"{prefix}{name}.png"
         fig.tight_layout()
-        fig.savefig(path, dpi=110)
+        # "tight": the figure grows to hold a legend placed beside the axes (_legend)
+        fig.savefig(path, dpi=110, bbox_inches="tight")
         plt.close(fig)
         paths.append(path)
 
@@ -210,7 +211,7 @@ def plot_runs(runs: Sequence[RunData], out_dir: Path, prefix: str = "") -> list[
     ax.set_ylabel("Ψ(R, R_d)")
     ax.set_title("Configuration error (Eq. 4)")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    _legend(ax, 8)
     save(fig, "psi")
 
     fig, ax = plt.subplots(figsize=(8, 4))
@@ -219,7 +220,7 @@ def plot_runs(runs: Sequence[RunData], out_dir: Path, prefix: str = "") -> list[
     ax.set_xlabel("t [s]")
     ax.set_ylabel("error angle [deg]")
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8)
+    _legend(ax, 8)
     save(fig, "error")
 
     fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
@@ -234,7 +235,7 @@ def plot_runs(runs: Sequence[RunData], out_dir: Path, prefix: str = "") -> list[
         ax.grid(True, alpha=0.3)
     axes[1, 0].set_xlabel("t [s]")
     axes[1, 1].set_xlabel("t [s]")
-    axes[0, 0].legend(fontsize=7)
+    _legend(axes[0, 0], 7, beside=axes[0, 1])
     save(fig, "thrust")
 
     if any(len(r.wind_t_s) for r in runs):
@@ -251,21 +252,51 @@ def plot_runs(runs: Sequence[RunData], out_dir: Path, prefix: str = "") -> list[
             ax.set_ylabel(f"wind b{i + 1} [m/s]")
             ax.grid(True, alpha=0.3)
         axes[1].set_xlabel("t [s]")
-        axes[0].legend(fontsize=7)
+        _legend(axes[0], 7)
         save(fig, "wind")
 
     fig, ax = plt.subplots(figsize=(8, 4))
     for r in runs:
-        ax.plot(r.t_s, r.lemma1_slack_N, label=f"{r.name} Lemma 1", lw=1.0)
-        ax.plot(r.t_s, r.prop2_slack_N, ls="--", label=f"{r.name} Prop. 2", lw=1.0)
+        (line,) = ax.plot(r.t_s, r.lemma1_slack_N, label=f"{r.name} Lemma 1", lw=1.0)
+        # a run's two margins in one colour, told apart by the line style
+        ax.plot(
+            r.t_s,
+            r.prop2_slack_N,
+            ls="--",
+            color=line.get_color(),
+            label=f"{r.name} Prop. 2",
+            lw=1.0,
+        )
     ax.axhline(0.0, color="k", lw=0.8)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("slack [N]")
     ax.set_title("Margins: Lemma 1 (Eq. 19) and Prop. 2 (Eq. 24)")
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7)
+    _legend(ax, 7)
     save(fig, "margins")
     return paths
+
+
+# Entries a legend may have inside the axes; more go beside them, where they hide no curve.
+_LEGEND_INSIDE = 4
+
+
+def _legend(ax: Any, fontsize: int, beside: Any = None) -> None:
+    """The legend of ``ax``'s curves: inside it, where it hides the least, for a few entries;
+    for more (an experiment's matrix of runs), right of ``beside`` (default ``ax``), where it
+    hides no curve."""
+    handles, labels = ax.get_legend_handles_labels()
+    if len(handles) <= _LEGEND_INSIDE:
+        ax.legend(handles, labels, fontsize=fontsize)
+        return
+    (beside or ax).legend(
+        handles,
+        labels,
+        fontsize=fontsize,
+        loc="upper left",
+        bbox_to_anchor=(1.02, 1.0),
+        borderaxespad=0.0,
+    )
 
 
 def format_table(rows: Sequence[dict[str, Any]]) -> str:

@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from rig.config import RigConfig
@@ -133,6 +134,28 @@ def test_report_writes_figures_and_overlays(gust_log: Path, tmp_path: Path) -> N
         assert Path(f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert len(summary["runs"]) == 2
+
+
+@pytest.mark.parametrize("n_curves", [2, 8])
+def test_a_legend_of_many_runs_sits_beside_the_curves(n_curves: int) -> None:
+    # An experiment overlays 8 runs or more: their legend inside the axes hid the curves.
+    # A few entries stay inside, where they hide the least.
+    from rig.report import _LEGEND_INSIDE, _legend, _pyplot
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4))
+    t = np.linspace(0.0, 10.0, 2000)
+    for k in range(n_curves):
+        ax.plot(t, np.sin(t + k), label=f"run {k}")
+    _legend(ax, 8)
+    fig.canvas.draw()
+    box = ax.get_legend().get_window_extent()
+    axes_box = ax.get_window_extent()
+    plt.close(fig)
+    if n_curves <= _LEGEND_INSIDE:
+        assert axes_box.x0 <= box.x0 and box.x1 <= axes_box.x1
+    else:
+        assert box.x0 > axes_box.x1  # wholly right of the axes
 
 
 def test_report_cli_errors_on_missing_log(tmp_path: Path) -> None:
