@@ -1,0 +1,221 @@
+"""Whole topics of a flowrig log at once, as columns: the reader of the re-run and the report.
+
+Where every chunk of a log has its message indexes, the payloads of a topic are cut out of the
+decompressed chunks by those indexes and decoded a batch at a time, as one JSON array, by a
+msgspec decoder of typed records (the fields the caller needs, the others skipped). A log this
+reader does not take (truncated, no indexes) gets None, and the caller reads it message by
+message (:func:`rig.logio.iter_messages`).
+
+Moved here from rig/replay.py, so that ``rig report`` reads columns without importing the
+re-run's runtime, devices and simulator.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rig.logio import (
+    _CHUNK,
+    _MAGIC,
+    _MSG,
+    LogError,
+    _decompress,
+    _records,
+    _string,
+    _Unsupported,
+)
+
+_OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_INDEX = 0x04, 0x05, 0x06, 0x07
+_OP_DATA_END, _OP_FOOTER = 0x0F, 0x02
+_U16 = struct.Struct("<H")
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+_I64 = struct.Struct("<q")
+_ENTRY = struct.Struct("<QQ")
+_MSG_DATA = 9 + _MSG.size  # a message record's payload starts here
+
+
+def _plan(
+    path: Path,
+) -> tuple[bytes, dict[int, str], list[tuple[int, int, list[tuple[int, int, int]], bool]]] | None:
+    """The data section's chunks, each with its message indexes ((channel, start, end) of
+    the entries) and whether they can be trusted: the chunk has some and a record other than
+    a message index follows them (the writer finished that chunk's indexes). None when the log
+    has what this reader leaves to iter_messages (no magic, messages outside chunks, an index
+    naming a channel not declared at the top level)."""
+    if not path.is_file():
+        raise LogError(f"{path}: no such log file")
+    buf = path.read_bytes()
+    if not buf.startswith(_MAGIC):
+        return None
+    channels: dict[int, str] = {}
+    chunks: list[tuple[int, int, list[tuple[int, int, int]], bool]] = []
+    current: tuple[int, int, list[tuple[int, int, int]]] | None = None
+
+    def close(trusted: bool) -> None:
+        nonlocal current
+        if current is not None:
+            a, b, idx = current
+            chunks.append((a, b, idx, trusted and bool(idx)))
+            current = None
+
+    for op, a, b in _records(buf, len(_MAGIC), len(buf)):
+        if op == _OP_INDEX and current is not None:
+            (cid,) = _U16.unpack_from(buf, a)
+            (n,) = _U32.unpack_from(buf, a + 2)
+            if a + 6 + n > b:
+                return None
+            current[2].append((cid, a + 6, a + 6 + n))
+            continue
+        close(True)
+        if op == _OP_CHUNK:
+            current = (a, b, [])
+        elif op == _OP_CHANNEL:
+            (cid,) = _U16.unpack_from(buf, a)
+            channels[cid] = _string(buf, a + 4)[0]
+        elif op == _OP_MESSAGE:
+            return None
+        elif op in (_OP_DATA_END, _OP_FOOTER):
+            break  # the summary section repeats channels; the data section is complete
+    close(False)  # the file ends after this chunk's indexes: they may be incomplete
+    for _a, _b, idx, trusted in chunks:
+        if trusted and any(cid not in channels for cid, _ia, _ib in idx):
+            return None
+    return buf, channels, chunks
+
+
+@dataclass(slots=True)
+class _Topic:
+    """One topic's messages in file order: the tick each belongs to (the last IMU message
+    before it; -1 before the first), log times (int64 arrays) and decoded records."""
+
+    tick: Any
+    t_ns: Any
+    recs: list[Any]
+
+
+# Decompressed chunk bytes decoded together: one JSON-array decode per channel and batch.
+_BATCH_BYTES = 8 << 20
+
+
+_Plan = tuple[bytes, dict[int, str], list[tuple[int, int, list[tuple[int, int, int]], bool]]]
+
+
+def _column_plan(path: Path) -> _Plan | None:
+    """The log's plan (:func:`_plan`) if every chunk has trusted message indexes, else None."""
+    try:
+        plan = _plan(path)
+    except _Unsupported:
+        return None
+    if plan is None or not plan[2] or not all(trusted for _a, _b, _i, trusted in plan[2]):
+        return None
+    return plan
+
+
+def read_columns(
+    path: Path,
+    topics: tuple[str, ...],
+    decoders: dict[str, Callable[[Any], Any]],
+    plan: _Plan | None = None,
+) -> dict[str, _Topic] | None:
+    """``topics`` of a log whose every chunk has trusted message indexes (of ``plan``, read
+    from the file when not given); None for any other log (or an index that points outside
+    its chunk). ``decoders[topic]`` decodes a JSON array of the topic's payloads into a list
+    (a msgspec decoder of typed records). A topic's ticks are positions among the "imu"
+    messages: all -1 when "imu" is not among ``topics``."""
+    import numpy as np
+
+    if plan is None:
+        plan = _column_plan(path)
+        if plan is None:
+            return None
+    buf, channels, chunks = plan
+    decode = decoders
+    want = {cid: t for cid, t in channels.items() if t in topics}
+    keys: dict[str, list[Any]] = {t: [] for t in topics}
+    stamps: dict[str, list[Any]] = {t: [] for t in topics}
+    recs: dict[str, list[Any]] = {t: [] for t in topics}
+    lengths = np.arange(1, 9)
+    batch: list[bytes] = []
+    batch_chunk: list[int] = []
+    # per topic: (position in the batch, the chunk's message index entries for it)
+    batch_index: dict[str, list[tuple[int, bytes]]] = {t: [] for t in topics}
+
+    def decode_batch() -> bool:
+        big = b"".join(batch)
+        sizes = np.array([len(x) for x in batch], dtype=np.int64)
+        bases = np.concatenate(([0], np.cumsum(sizes)[:-1]))
+        data = np.frombuffer(big, dtype=np.uint8)
+        view = memoryview(big)
+        for topic, items in batch_index.items():
+            if not items:
+                continue
+            where = [c for c, _ix in items]
+            counts = [len(ix) // 16 for _c, ix in items]
+            entry = np.frombuffer(b"".join(ix for _c, ix in items), dtype="<u8").reshape(-1, 2)
+            offsets = entry[:, 1].astype(np.int64)
+            base = np.repeat(bases[where], counts)
+            limit = base + np.repeat(sizes[where], counts)
+            start = base + offsets
+            if bool((offsets < 0).any()) or bool((start + _MSG_DATA > limit).any()):
+                return False
+            size = data[start[:, None] + lengths].view("<u8")[:, 0].astype(np.int64)
+            end = start + 9 + size
+            if bool((size < _MSG.size).any()) or bool((end > limit).any()):
+                return False
+            payload = b",".join(
+                map(view.__getitem__, map(slice, (start + _MSG_DATA).tolist(), end.tolist()))
+            )
+            recs[topic].extend(decode[topic](b"[" + payload + b"]"))
+            chunk_no = np.repeat(np.array(batch_chunk, dtype=np.int64)[where], counts)
+            keys[topic].append((chunk_no << 40) + offsets)
+            stamps[topic].append(entry[:, 0].astype(np.int64))
+            items.clear()
+        batch.clear()
+        batch_chunk.clear()
+        return True
+
+    held = 0
+    for ci, (a, b, indexes, _trusted) in enumerate(chunks):
+        _start, _end, usize, _crc = _CHUNK.unpack_from(buf, a)
+        kind, off = _string(buf, a + _CHUNK.size)
+        (rlen,) = _U64.unpack_from(buf, off)
+        off += 8
+        if off + rlen > b:
+            return None
+        raw = _decompress(kind, buf[off : off + rlen], usize)
+        mine = [(want[cid], ia, ib) for cid, ia, ib in indexes if cid in want and ib > ia]
+        if not mine:
+            continue
+        pos = len(batch)
+        batch.append(raw)
+        batch_chunk.append(ci)
+        for topic, ia, ib in mine:
+            if (ib - ia) % 16:
+                return None
+            batch_index[topic].append((pos, buf[ia:ib]))
+        held += len(raw)
+        if held >= _BATCH_BYTES:
+            if not decode_batch():
+                return None
+            held = 0
+    if batch and not decode_batch():
+        return None
+    out: dict[str, _Topic] = {}
+    for t in topics:
+        k = np.concatenate(keys[t]) if keys[t] else np.zeros(0, dtype=np.int64)
+        ts = np.concatenate(stamps[t]) if stamps[t] else np.zeros(0, dtype=np.int64)
+        r = recs[t]
+        if k.size > 1 and not bool(np.all(k[1:] > k[:-1])):
+            o = np.argsort(k, kind="stable")
+            k, ts = k[o], ts[o]
+            r = [r[i] for i in o.tolist()]
+        out[t] = _Topic(k, ts, r)
+    imu_keys = out["imu"].tick if "imu" in out else np.zeros(0, dtype=np.int64)
+    for t in topics:
+        out[t].tick = np.searchsorted(imu_keys, out[t].tick, side="right") - 1
+    return out
