@@ -14,8 +14,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 
+from rig.logcolumns import read_columns
 from rig.logio import LogError, iter_messages, read_metadata
 from rig.summary import SummaryTracker
 
@@ -72,35 +74,8 @@ def load_runs(path: str | Path, name: str | None = None) -> list[RunData]:
     (an ``idle`` or a stop ends it), and each is its own run: named ``NAME #k`` when there are
     several, its times and its settle time from its own first controlled tick."""
     p = Path(path)
-    spans: list[_Span] = []
-    cur: _Span | None = None
-    events = []
-    for m in iter_messages(p, ["state", "control", "wind", "events"]):
-        d = m.data
-        if m.topic == "state":
-            if d["mode"] == "ACTIVE":
-                if cur is None:
-                    cur = _Span()
-                    spans.append(cur)
-                cur.t.append(d["t_s"])
-                cur.psi.append(d["psi"])
-                cur.err.append(d["error_angle_deg"])
-            else:
-                cur = None
-        elif m.topic == "control":
-            if cur is not None:
-                cur.thr.append(d["thrust_cmd_N"])
-                cur.dem.append(d["thrust_demand_N"])
-                cur.sat.append(d["saturated"])
-                cur.l1.append(d["lemma1_slack_N"])
-                cur.p2.append(d["prop2_slack_N"])
-        elif m.topic == "wind":
-            if cur is not None:
-                cur.wt.append(d["t_s"])
-                cur.we.append(d["wind_B_m_s"])
-                cur.wtrue.append([math.nan if v is None else v for v in d["true_wind_B_m_s"]])
-        elif m.topic == "events":
-            events.append(d)
+    got = _spans_from_columns(p)
+    spans, events = got if got is not None else _spans_from_messages(p)
     spans = [s for s in spans if min(len(s.t), len(s.thr)) > 0]
     if not spans:
         raise LogError(f"{p}: no controlled (ACTIVE) ticks in this log")
@@ -144,6 +119,128 @@ def load_runs(path: str | Path, name: str | None = None) -> list[RunData]:
             )
         )
     return runs
+
+
+def _spans_from_messages(p: Path) -> tuple[list[_Span], list[dict[str, Any]]]:
+    """The ACTIVE spans and the events of any log, message by message in file order."""
+    spans: list[_Span] = []
+    cur: _Span | None = None
+    events = []
+    for m in iter_messages(p, ["state", "control", "wind", "events"]):
+        d = m.data
+        if m.topic == "state":
+            if d["mode"] == "ACTIVE":
+                if cur is None:
+                    cur = _Span()
+                    spans.append(cur)
+                cur.t.append(d["t_s"])
+                cur.psi.append(d["psi"])
+                cur.err.append(d["error_angle_deg"])
+            else:
+                cur = None
+        elif m.topic == "control":
+            if cur is not None:
+                cur.thr.append(d["thrust_cmd_N"])
+                cur.dem.append(d["thrust_demand_N"])
+                cur.sat.append(d["saturated"])
+                cur.l1.append(d["lemma1_slack_N"])
+                cur.p2.append(d["prop2_slack_N"])
+        elif m.topic == "wind":
+            if cur is not None:
+                cur.wt.append(d["t_s"])
+                cur.we.append(d["wind_B_m_s"])
+                cur.wtrue.append([math.nan if v is None else v for v in d["true_wind_B_m_s"]])
+        elif m.topic == "events":
+            events.append(d)
+    return spans, events
+
+
+class _StateRow(msgspec.Struct, gc=False):
+    seq: int
+    t_s: float
+    psi: float | None
+    error_angle_deg: float | None
+    mode: str
+
+
+class _ControlRow(msgspec.Struct, gc=False):
+    seq: int
+    thrust_cmd_N: tuple[float | None, ...]
+    thrust_demand_N: tuple[float | None, ...]
+    saturated: tuple[bool, ...]
+    lemma1_slack_N: float | None
+    prop2_slack_N: float | None
+
+
+class _WindRow(msgspec.Struct, gc=False):
+    seq: int
+    t_s: float
+    wind_B_m_s: tuple[float | None, ...]
+    true_wind_B_m_s: tuple[float | None, ...]
+
+
+_DECODERS: dict[str, Any] = {
+    "state": msgspec.json.Decoder(list[_StateRow]).decode,
+    "control": msgspec.json.Decoder(list[_ControlRow]).decode,
+    "wind": msgspec.json.Decoder(list[_WindRow]).decode,
+    "events": msgspec.json.decode,
+}
+
+
+def _spans_from_columns(p: Path) -> tuple[list[_Span], list[dict[str, Any]]] | None:
+    """What :func:`_spans_from_messages` reads, from whole topics at once
+    (:func:`rig.logcolumns.read_columns`): a tick's control and wind messages go with its
+    state message by their ``seq``, as the loop puts them after it. None for a log this
+    reader does not take (no complete indexes, other fields, a ``seq`` that does not rise)."""
+    if not p.is_file():
+        raise LogError(f"{p}: no such log file")
+    try:
+        cols = read_columns(p, tuple(_DECODERS), _DECODERS)
+    except (msgspec.ValidationError, msgspec.DecodeError):
+        return None
+    if cols is None:
+        return None
+    states = cols["state"].recs
+    seqs = np.fromiter((r.seq for r in states), dtype=np.int64, count=len(states))
+    if seqs.size > 1 and not bool(np.all(seqs[1:] > seqs[:-1])):
+        return None
+    active = np.fromiter((r.mode == "ACTIVE" for r in states), dtype=bool, count=len(states))
+    starts = active & ~np.concatenate(([False], active[:-1]))
+    span_of = np.where(active, np.cumsum(starts) - 1, -1)
+    spans = [_Span() for _ in range(int(starts.sum()))]
+
+    def owners(recs: list[Any]) -> Any:
+        """The span of each record: that of the state message with its seq (-1: none)."""
+        if not len(seqs):
+            return np.full(len(recs), -1)
+        s = np.fromiter((r.seq for r in recs), dtype=np.int64, count=len(recs))
+        at = np.minimum(np.searchsorted(seqs, s), len(seqs) - 1)
+        return np.where(seqs[at] == s, span_of[at], -1)
+
+    for i, k in enumerate(span_of.tolist()):
+        if k >= 0:
+            sp, r = spans[k], states[i]
+            sp.t.append(r.t_s)
+            sp.psi.append(r.psi)
+            sp.err.append(r.error_angle_deg)
+    controls = cols["control"].recs
+    for i, k in enumerate(owners(controls).tolist()):
+        if k >= 0:
+            sp, c = spans[k], controls[i]
+            sp.thr.append(c.thrust_cmd_N)
+            sp.dem.append(c.thrust_demand_N)
+            sp.sat.append(c.saturated)
+            sp.l1.append(c.lemma1_slack_N)
+            sp.p2.append(c.prop2_slack_N)
+    winds = cols["wind"].recs
+    nan = math.nan
+    for i, k in enumerate(owners(winds).tolist()):
+        if k >= 0:
+            sp, w = spans[k], winds[i]
+            sp.wt.append(w.t_s)
+            sp.we.append(w.wind_B_m_s)
+            sp.wtrue.append([nan if v is None else v for v in w.true_wind_B_m_s])
+    return spans, list(cols["events"].recs)
 
 
 def load_run(path: str | Path, name: str | None = None) -> RunData:

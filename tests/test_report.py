@@ -125,6 +125,46 @@ def test_each_go_of_a_session_is_its_own_run(tmp_path: Path) -> None:
     assert [row["name"] for row in out["runs"]] == ["session #1", "session #2"]
 
 
+def _truncated(src: Path, dst: Path) -> Path:
+    """``src`` cut in the middle of a chunk, as a killed writer leaves a log."""
+    data = src.read_bytes()
+    dst.write_bytes(data[: len(data) * 2 // 3])
+    return dst
+
+
+@pytest.mark.parametrize("which", ["gust", "two gos", "gust, truncated"])
+def test_the_column_reader_reads_what_the_message_reader_reads(
+    which: str, gust_log: Path, tmp_path: Path
+) -> None:
+    # load_runs reads whole topics where the log has its indexes (rig.logcolumns), and falls
+    # back to reading message by message: both give the same spans and events.
+    from rig.report import _spans_from_columns, _spans_from_messages
+
+    if which == "two gos":
+        log = tmp_path / "session.mcap"
+        _two_go_log(log)
+    elif which == "gust":
+        log = gust_log
+    else:
+        log = _truncated(gust_log, tmp_path / "cut.mcap")
+    slow, slow_events = _spans_from_messages(log)
+    fast = _spans_from_columns(log)
+    if which.endswith("truncated"):
+        assert fast is None  # its last chunk has no indexes: message by message
+        runs = load_run(log)
+        assert 0 < len(runs.t_s) < len(load_run(gust_log).t_s)
+        return
+    assert fast is not None
+    spans, events = fast
+    assert events == slow_events
+    assert len(spans) == len(slow) == (2 if which == "two gos" else 1)
+    for a, b in zip(spans, slow, strict=True):
+        for field in ("t", "psi", "err", "thr", "dem", "sat", "l1", "p2", "wt", "we", "wtrue"):
+            x, y = np.asarray(getattr(a, field), float), np.asarray(getattr(b, field), float)
+            assert x.shape == y.shape and x.shape[0] > 0, field
+            assert np.array_equal(x, y, equal_nan=True), field
+
+
 def test_report_writes_figures_and_overlays(gust_log: Path, tmp_path: Path) -> None:
     res = report([gust_log, gust_log], tmp_path / "out")
     names = {Path(f).name for f in res["figures"]}
