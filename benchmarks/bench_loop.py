@@ -194,6 +194,12 @@ def bench_rerun_and_report(log: Path) -> list[str]:
     report([long], long.parent / "report")
     took = time.perf_counter() - t
     out.append(f"report of a 60 s log                    {took:6.2f} s (target <= 10 s)")
+    # As a user runs it: `rig report` in a new process, its imports (matplotlib) included.
+    cmd = [sys.executable, "-m", "rig", "report", str(long), "--out", str(long.parent / "rep2")]
+    t = time.perf_counter()
+    subprocess.run(cmd, capture_output=True, check=True)
+    took = time.perf_counter() - t
+    out.append(f"rig report of a 60 s log, new process   {took:6.2f} s (target <= 10 s)")
     return out
 
 
