@@ -724,6 +724,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(format_gos(res.gos, 1.0 / cfg.loop.rate_hz))
     for go in res.gos:
         go.close()
+    if log_path is not None:
+        print(f"log: {log_path}  (figures: rig report {log_path})")
     return EXIT_OK
 
 

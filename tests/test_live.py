@@ -119,6 +119,36 @@ async def test_each_go_of_a_session_has_its_own_figures(tmp_path: Path) -> None:
         assert r.t0_s == g.t_first_s
 
 
+def test_rig_run_ends_with_a_row_per_go_and_the_log(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # What `rig run` prints when the session ends (the stand itself replaced by its result).
+    import rig.session
+    from rig.cli import main
+    from rig.live import LiveResult
+    from rig.summary import SummaryTracker
+
+    gos = []
+    for start, err in ((2.0, 3.0), (9.5, 1.5)):
+        g = SummaryTracker()
+        for k in range(400):
+            g.add(start + k / 800, err if k < 40 else 0.01)
+        gos.append(g)
+    monkeypatch.setattr(
+        rig.session,
+        "run_hardware",
+        lambda cfg, log: LiveResult(1, 1.0, "quit", "DISARMED", None, tuple(gos)),
+    )
+    log = tmp_path / "session.mcap"
+    assert main(["run", "--log", str(log)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    rows = [line.split() for line in out if line.split() and line.split()[0] in ("1", "2")]
+    assert [r[:3] for r in rows] == [["1", "2.000", "0.500"], ["2", "9.500", "0.500"]]
+    assert [r[3] for r in rows] == ["3.000", "1.500"]  # peak error
+    assert [r[5] for r in rows] == ["0.050", "0.050"]  # settle, from each go's own start
+    assert out[-1].startswith(f"log: {log}")
+
+
 @BOTH_WAYS
 async def test_imu_silence_stops_the_motors_within_the_timeout(direct: bool) -> None:
     loop, imu, escs = make(direct=direct)
