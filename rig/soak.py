@@ -1142,7 +1142,7 @@ def render_markdown(r: SoakResult, command: str = "") -> str:
         out += [
             "",
             "Per-tick data the rig keeps: the loop's run summary"
-            " (`rig.runtime.SummaryTracker`) holds at most 4,096 errors in memory (for the"
+            " (`rig.summary.SummaryTracker`) holds at most 4,096 errors in memory (for the"
             " steady error) and spools the rest to an unlinked temporary file:"
             f" {warm.summary_bytes / 2**20:.2f} MiB in memory at warm-up end,"
             f" {last.summary_bytes / 2**20:.2f} MiB at the end. The MCAP writer"

@@ -1,4 +1,4 @@
-"""The run summary (rig.runtime.SummaryTracker) holds a bounded number of errors in memory
+"""The run summary (rig.summary.SummaryTracker) holds a bounded number of errors in memory
 (the rest in a spool file) yet gives the figures of the full series: the steady error over the
 last 10 % of the ticks, the settle time."""
 
