@@ -18,12 +18,15 @@ import itertools
 import json
 import os
 import statistics
+import struct
 from array import array
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+from mcap.opcode import Opcode
 from mcap.records import (
     Attachment,
     Channel,
@@ -35,7 +38,7 @@ from mcap.records import (
     Metadata,
     Schema,
 )
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.stream_reader import StreamReader, breakup_chunk, get_chunk_data_stream
 from mcap.writer import CompressionType, Writer
 
 from rig.logio import LogError
@@ -47,6 +50,8 @@ IRREGULAR_TOPICS = frozenset({"events", "calibration"})
 """Channels written on occasion, not periodically: no time-gap analysis."""
 MAX_LISTED_GAPS = 5
 _RECORD_LIMIT = 1 << 30  # a length past this is garbage, not a record
+_BATCHED = True  # log_info takes a chunk of messages whole (tests compare it with False)
+_FOLD = 1 << 16  # sequences counted together (add_many)
 
 
 @dataclass
@@ -62,9 +67,50 @@ class _Scan:
     size: int = 0
 
 
-def _stream(path: Path, scan: _Scan) -> Iterator[Any]:
+class _Messages(dict[int, tuple[list[int], list[int]]]):
+    """A chunk's messages, by channel id: their sequence numbers and log times, in order."""
+
+
+_MSG_HEAD = struct.Struct("<HIQ")  # channel id, sequence, log time
+_REC_HEAD = struct.Struct("<BQ")  # opcode, length
+_MSG_FIXED = 22  # channel id, sequence, log time, publish time
+
+
+def _chunk_messages(chunk: Chunk) -> _Messages | None:
+    """The messages of a chunk without a record object each, for ``rig log info``; None for
+    a chunk that holds other records (schemas, channels) or does not parse cleanly, which then
+    goes through the mcap reader as before. Decompression and the CRC check are mcap's, and
+    raise as they do there."""
+    stream, size = get_chunk_data_stream(chunk, validate_crc=True)
+    data = stream.read(size)
+    out = _Messages()
+    off = 0
+    while off < size:
+        if off + 9 > size:
+            return None
+        op, length = _REC_HEAD.unpack_from(data, off)
+        body = off + 9
+        off = body + length
+        if off > size:
+            return None
+        if op == Opcode.MESSAGE:
+            if length < _MSG_FIXED:
+                return None
+            cid, seq, log_time = _MSG_HEAD.unpack_from(data, body)
+            got = out.get(cid)
+            if got is None:
+                got = out[cid] = ([], [])
+            got[0].append(seq)
+            got[1].append(log_time)
+        elif op in (Opcode.SCHEMA, Opcode.CHANNEL):
+            return None
+    return out
+
+
+def _stream(path: Path, scan: _Scan, *, messages: bool = False) -> Iterator[Any]:
     """Yield Schema, Channel, Message, Metadata and Attachment records in file order, the
-    contents of chunks included; record in ``scan`` how the pass went."""
+    contents of chunks included; record in ``scan`` how the pass went. With ``messages``, a
+    chunk of messages only comes as one :class:`_Messages` instead of a Message each."""
     scan.size = path.stat().st_size
     with path.open("rb") as fh:
         reader = StreamReader(fh, emit_chunks=True, record_size_limit=_RECORD_LIMIT)
@@ -84,7 +130,8 @@ def _stream(path: Path, scan: _Scan) -> Iterator[Any]:
                 scan.header = rec
             elif isinstance(rec, Chunk):
                 try:
-                    inner = breakup_chunk(rec, validate_crc=True)
+                    batch = _chunk_messages(rec) if messages else None
+                    inner = [batch] if batch is not None else breakup_chunk(rec, validate_crc=True)
                 except Exception:
                     scan.bad_chunks += 1
                 else:
@@ -126,8 +173,10 @@ class _ChannelStats:
     sequence_gaps: int = 0
     missing_sequences: int = 0
     times: array[int] = field(default_factory=lambda: array("q"))
+    _pending: array[int] = field(default_factory=lambda: array("q"))  # sequences not yet folded
 
     def add(self, msg: Message) -> None:
+        self._fold()  # the sequences before it first
         self.messages += 1
         t = msg.log_time
         self.first_ns = t if self.first_ns is None else min(self.first_ns, t)
@@ -142,7 +191,41 @@ class _ChannelStats:
                     self.missing_sequences += step - 1
         self.last_seq = seq
 
+    def add_many(self, seqs: list[int], times: list[int]) -> None:
+        """:meth:`add` of each of these messages in turn (their sequences and log times); the
+        sequence gaps are counted a fold of many chunks at a time (:meth:`_fold`)."""
+        if not seqs:
+            return
+        self.messages += len(seqs)
+        lo, hi = min(times), max(times)
+        self.first_ns = lo if self.first_ns is None else min(self.first_ns, lo)
+        self.last_ns = hi if self.last_ns is None else max(self.last_ns, hi)
+        self.times.extend(times)
+        self._pending.extend(seqs)
+        if len(self._pending) >= _FOLD:
+            self._fold()
+
+    def _fold(self) -> None:
+        """Count the sequence gaps of the pending sequences, as :meth:`add` does one by one."""
+        if not self._pending:
+            return
+        s = np.frombuffer(self._pending, dtype=np.int64)
+        prev = np.empty_like(s)
+        prev[1:] = s[:-1]
+        prev[0] = self.last_seq if self.last_seq is not None else 0
+        counted = s != 0  # a zero sequence is a writer that does not number its messages
+        if self.last_seq is None:
+            counted[0] = False
+        step = (s - prev) & 0xFFFFFFFF
+        self.sequence_gaps += int((counted & (step != 1)).sum())
+        skipped = counted & (step > 1) & (step < 0x80000000)
+        self.missing_sequences += int((step[skipped] - 1).sum())
+        self.last_seq = int(s[-1])
+        del s
+        self._pending = array("q")
+
     def summary(self) -> dict[str, Any]:
+        self._fold()
         out: dict[str, Any] = {
             "topic": self.topic,
             "schema": self.schema,
@@ -205,8 +288,15 @@ def log_info(path: str | Path) -> dict[str, Any]:
     metadata: list[str] = []
     attachments: list[str] = []
     orphans = 0
-    for rec in _stream(p, scan):
-        if isinstance(rec, Message):
+    for rec in _stream(p, scan, messages=_BATCHED):
+        if isinstance(rec, _Messages):
+            for cid, (seqs, times) in rec.items():
+                ch = channels.get(cid)
+                if ch is None:
+                    orphans += len(seqs)
+                else:
+                    ch.add_many(seqs, times)
+        elif isinstance(rec, Message):
             ch = channels.get(rec.channel_id)
             if ch is None:
                 orphans += 1

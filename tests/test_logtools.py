@@ -12,6 +12,8 @@ import time
 from pathlib import Path
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 from mcap.records import Chunk
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
@@ -214,3 +216,116 @@ def test_a_many_chunk_log_keeps_its_chunk_indexes_on_disk_and_reads(tmp_path: Pa
     assert seqs == list(range(1, n + 1))
     info = log_info(path)
     assert info["complete"] and info["chunks"] == chunks
+
+
+def _info_both_ways(log: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[dict, dict]:
+    """log_info with chunks of messages taken whole, and with a Message record each."""
+    import rig.logtools
+
+    fast = log_info(log)
+    monkeypatch.setattr(rig.logtools, "_BATCHED", False)
+    slow = log_info(log)
+    monkeypatch.setattr(rig.logtools, "_BATCHED", True)
+    return fast, slow
+
+
+_SEQ = st.one_of(
+    st.integers(0, 3),
+    st.integers(0xFFFFFFF0, 0xFFFFFFFF),  # about to wrap
+    st.integers(0, 0xFFFFFFFF),
+)
+
+
+@given(
+    msgs=st.lists(st.tuples(st.integers(0, 2), _SEQ, st.integers(0, 10**9)), max_size=80),
+    step=st.booleans(),
+)
+def test_info_of_chunks_taken_whole_is_that_of_each_message(
+    msgs: list[tuple[int, int, int]], step: bool, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    # Sequence numbers in any order (repeats, zeros, wrap-arounds, jumps) on three channels
+    # declared as they come, in small chunks (so that chunks of messages only alternate with
+    # chunks read message by message): the same counts, gaps and times as message by message.
+    import rig.logtools
+
+    log = tmp_path_factory.mktemp("batched") / "random.mcap"
+    with log.open("wb") as fh:
+        w = Writer(fh, chunk_size=256, compression=CompressionType.ZSTD)
+        w.start(profile="", library="test")
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        chans: dict[int, int] = {}
+        for k, (c, seq, t) in enumerate(msgs):
+            if c not in chans:  # declared when first used: a channel record in a later chunk
+                chans[c] = w.register_channel(f"c{c}", "json", sid)
+            t = k * 10_000_000 if step else t  # periodic (time gaps analysed) or not
+            w.add_message(chans[c], log_time=t, data=b"{}", publish_time=t, sequence=seq)
+        w.finish()
+    fast = log_info(log)
+    fold = rig.logtools._FOLD
+    rig.logtools._FOLD = 3  # sequences counted a few at a time, across chunks
+    try:
+        folded = log_info(log)
+    finally:
+        rig.logtools._FOLD = fold
+    rig.logtools._BATCHED = False
+    try:
+        slow = log_info(log)
+    finally:
+        rig.logtools._BATCHED = True
+    assert fast == slow and folded == slow
+
+
+def test_info_of_flowrig_damaged_and_recovered_logs_is_the_same_either_way(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import asyncio
+
+    dry = tmp_path / "dry.mcap"
+    asyncio.run(run_lockstep(RigConfig(), 0.5, dry))
+    gaps = tmp_path / "gaps.mcap"
+    _synthetic(gaps)
+    data = bytearray(dry.read_bytes())
+    ends = []
+    with dry.open("rb") as fh:
+        for rec in StreamReader(fh, emit_chunks=True).records:
+            if isinstance(rec, Chunk):
+                ends.append(fh.tell())
+    end = ends[len(ends) // 2]
+    data[end - 6 : end - 2] = bytes(b ^ 0xFF for b in data[end - 6 : end - 2])
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(dry.read_bytes()[: dry.stat().st_size * 2 // 3])
+    fixed = recover(cut, tmp_path / "fixed.mcap")  # the mcap writer: channels inside chunks
+    for log in (dry, gaps, bad, cut, fixed):
+        fast, slow = _info_both_ways(log, monkeypatch)
+        assert fast == slow, log.name
+    assert _info_both_ways(bad, monkeypatch)[0]["bad_chunks"] == 1
+
+
+def test_info_of_a_channel_declared_late_is_the_same_either_way(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Channel b is declared after 40 messages of a, inside a chunk that is read message by
+    # message, between chunks of messages taken whole; a has a gap on each side of it.
+    log = tmp_path / "late.mcap"
+    with log.open("wb") as fh:
+        w = Writer(fh, chunk_size=256, compression=CompressionType.ZSTD)
+        w.start(profile="", library="test")
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        a = w.register_channel("a", "json", sid)
+        seq = 0
+        for i in range(40):
+            seq += 3 if i == 20 else 1
+            w.add_message(a, log_time=i, data=b"{}", publish_time=i, sequence=seq)
+        b = w.register_channel("b", "json", sid)
+        for i in range(40):
+            seq += 5 if i == 30 else 1
+            ch = b if i % 2 else a
+            w.add_message(ch, log_time=40 + i, data=b"{}", publish_time=i, sequence=seq)
+        w.finish()
+    fast, slow = _info_both_ways(log, monkeypatch)
+    assert fast == slow
+    ca = fast["channels"][0]
+    # a: 2 missing at i = 20; then every other number (19 gaps, 1 missing each), 5 at i = 30
+    assert (ca["topic"], ca["sequence_gaps"], ca["missing_sequences"]) == ("a", 20, 25)
