@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -73,12 +75,20 @@ async def test_info_of_a_dry_run_log_with_frame_transforms(tmp_path: Path) -> No
         assert (tf["parent_frame_id"], tf["child_frame_id"]) == ("world", "stand")
 
 
+@contextlib.contextmanager
+def _mcap(path: Path, chunk_size: int) -> Iterator[tuple[Writer, int]]:
+    """A log written by the mcap package's writer (zstd chunks), with one schema: the writer
+    and the schema's id; finished when the block ends."""
+    with path.open("wb") as fh:
+        w = Writer(fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        w.start(profile="", library="test")
+        yield w, w.register_schema("s", "jsonschema", b"{}")
+        w.finish()
+
+
 def _synthetic(path: Path) -> None:
     """100 Hz for 1 s with a 0.3 s pause and three lost sequence numbers."""
-    with path.open("wb") as fh:
-        w = Writer(fh, chunk_size=1024, compression=CompressionType.ZSTD)
-        w.start(profile="", library="test")
-        sid = w.register_schema("s", "jsonschema", b"{}")
+    with _mcap(path, 1024) as (w, sid):
         ch = w.register_channel("a", "json", sid)
         seq = 0
         for i in range(100):
@@ -88,7 +98,6 @@ def _synthetic(path: Path) -> None:
             t = i * 10_000_000
             w.add_message(ch, log_time=t, data=b"{}", publish_time=t, sequence=seq)
         w.add_metadata("note", {"k": "v"})
-        w.finish()
 
 
 def test_info_finds_time_and_sequence_gaps(tmp_path: Path) -> None:
@@ -249,17 +258,13 @@ def test_info_of_chunks_taken_whole_is_that_of_each_message(
     import rig.logtools
 
     log = tmp_path_factory.mktemp("batched") / "random.mcap"
-    with log.open("wb") as fh:
-        w = Writer(fh, chunk_size=256, compression=CompressionType.ZSTD)
-        w.start(profile="", library="test")
-        sid = w.register_schema("s", "jsonschema", b"{}")
+    with _mcap(log, 256) as (w, sid):
         chans: dict[int, int] = {}
         for k, (c, seq, t) in enumerate(msgs):
             if c not in chans:  # declared when first used: a channel record in a later chunk
                 chans[c] = w.register_channel(f"c{c}", "json", sid)
             t = k * 10_000_000 if step else t  # periodic (time gaps analysed) or not
             w.add_message(chans[c], log_time=t, data=b"{}", publish_time=t, sequence=seq)
-        w.finish()
     fast = log_info(log)
     fold = rig.logtools._FOLD
     rig.logtools._FOLD = 3  # sequences counted a few at a time, across chunks
@@ -309,10 +314,7 @@ def test_info_of_a_channel_declared_late_is_the_same_either_way(
     # Channel b is declared after 40 messages of a, inside a chunk that is read message by
     # message, between chunks of messages taken whole; a has a gap on each side of it.
     log = tmp_path / "late.mcap"
-    with log.open("wb") as fh:
-        w = Writer(fh, chunk_size=256, compression=CompressionType.ZSTD)
-        w.start(profile="", library="test")
-        sid = w.register_schema("s", "jsonschema", b"{}")
+    with _mcap(log, 256) as (w, sid):
         a = w.register_channel("a", "json", sid)
         seq = 0
         for i in range(40):
@@ -323,7 +325,6 @@ def test_info_of_a_channel_declared_late_is_the_same_either_way(
             seq += 5 if i == 30 else 1
             ch = b if i % 2 else a
             w.add_message(ch, log_time=40 + i, data=b"{}", publish_time=i, sequence=seq)
-        w.finish()
     fast, slow = _info_both_ways(log, monkeypatch)
     assert fast == slow
     ca = fast["channels"][0]
