@@ -287,9 +287,30 @@ def _pyplot() -> Any:
     return plt
 
 
+def _colours(n: int) -> list[Any]:
+    """A colour for each of ``n`` runs, all different: matplotlib's ten for up to ten runs (the
+    default), its twenty paired ones for up to twenty, then ``n`` along the turbo colour map."""
+    from matplotlib import colormaps
+
+    if n <= 20:
+        listed = colormaps["tab10" if n <= 10 else "tab20"]
+        return [listed(i) for i in range(n)]  # a listed map's i-th colour
+    cmap = colormaps["turbo"]
+    return [cmap(x) for x in np.linspace(0.05, 0.95, n).tolist()]
+
+
 def plot_runs(runs: Sequence[RunData], out_dir: Path, prefix: str = "") -> list[Path]:
     """Write the figures for ``runs`` (overlaid) into ``out_dir``; returns the paths."""
     plt = _pyplot()
+    from cycler import cycler
+
+    # Every run the same colour in every figure, and no two runs alike however many there are
+    # (the default cycle repeats after ten: an experiment's matrix can have more).
+    with plt.rc_context({"axes.prop_cycle": cycler(color=_colours(max(1, len(runs))))}):
+        return _plot_runs(plt, runs, out_dir, prefix)
+
+
+def _plot_runs(plt: Any, runs: Sequence[RunData], out_dir: Path, prefix: str) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     paths: list[Path] = []
 
@@ -376,6 +397,7 @@ def plot_runs(runs: Sequence[RunData], out_dir: Path, prefix: str = "") -> list[
 
 # Entries a legend may have inside the axes; more go beside them, where they hide no curve.
 _LEGEND_INSIDE = 4
+_LEGEND_ROWS = 16  # entries a column beside the axes holds
 
 
 def _legend(ax: Any, fontsize: int, beside: Any = None) -> None:
@@ -393,6 +415,7 @@ def _legend(ax: Any, fontsize: int, beside: Any = None) -> None:
         loc="upper left",
         bbox_to_anchor=(1.02, 1.0),
         borderaxespad=0.0,
+        ncols=1 + (len(handles) - 1) // _LEGEND_ROWS,  # no taller than the figure
     )
 
 

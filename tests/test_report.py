@@ -242,3 +242,33 @@ def test_paper_command_writes_every_figure(tmp_path: Path) -> None:
     assert d["rates"]["peak_error_deg_prioritized"] < d["rates"]["peak_error_deg_clip"]
     assert math.isfinite(d["fig2"]["wind_at_bound_m_s"])
     assert json.loads((out / "paper.json").read_text())["gust"] == d["gust"]
+
+
+@pytest.mark.parametrize("n_runs", [3, 12, 25])
+def test_every_run_has_a_colour_of_its_own(
+    n_runs: int, gust_log: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # matplotlib's default cycle repeats after ten curves; an experiment's matrix can have more.
+    # Three runs keep the default colours.
+    from dataclasses import replace
+
+    from matplotlib.colors import to_hex
+
+    from rig.report import _pyplot, plot_runs
+
+    plt = _pyplot()
+    base = load_run(gust_log)
+    runs = [replace(base, name=f"run {k}") for k in range(n_runs)]
+    figs: list = []
+    monkeypatch.setattr(plt, "close", figs.append)
+    plot_runs(runs, tmp_path)
+    error_axes = figs[1].axes[0]
+    colours = [to_hex(line.get_color()) for line in error_axes.get_lines()]
+    assert len(colours) == n_runs and len(set(colours)) == n_runs
+    thrust = [to_hex(line.get_color()) for line in figs[2].axes[3].get_lines()[:n_runs]]
+    assert thrust == colours  # a run is the same colour in every figure
+    if n_runs <= 10:
+        default = plt.rcParams["axes.prop_cycle"].by_key()["color"][:n_runs]
+        assert colours == [to_hex(c) for c in default]
+    for fig in figs:
+        fig.clf()
