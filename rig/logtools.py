@@ -221,7 +221,6 @@ class _ChannelStats:
         skipped = counted & (step > 1) & (step < 0x80000000)
         self.missing_sequences += int((step[skipped] - 1).sum())
         self.last_seq = int(s[-1])
-        del s
         self._pending = array("q")
 
     def summary(self) -> dict[str, Any]:

@@ -192,10 +192,8 @@ def _spans_from_columns(p: Path) -> tuple[list[_Span], list[dict[str, Any]]] | N
     (:func:`rig.logcolumns.read_columns`): a tick's control and wind messages go with its
     state message by their ``seq``, as the loop puts them after it. None for a log this
     reader does not take (no complete indexes, other fields, a ``seq`` that does not rise)."""
-    if not p.is_file():
-        raise LogError(f"{p}: no such log file")
     try:
-        cols = read_columns(p, tuple(_DECODERS), _DECODERS)
+        cols = read_columns(p, tuple(_DECODERS), _DECODERS)  # LogError if there is no file
     except (msgspec.ValidationError, msgspec.DecodeError):
         return None
     if cols is None:
