@@ -243,6 +243,12 @@ class ProbeArray(Device):
                 self._note_bad(1, f"sample for unknown probe {s.probe}")
         return tuple(self._latest)
 
+    def received(self) -> tuple[ProbeSample | None, ...]:
+        """The newest sample of every probe received so far, as :meth:`latest` without
+        polling the device: for a runner that receives between ticks (see
+        ``rig.runtime.Loop.poll_probes_in_tick``)."""
+        return tuple(self._latest)
+
     def probe_rates_hz(self) -> tuple[float, ...]:
         """Recent sample rate of each probe (0 before two samples)."""
         return tuple(1.0 / p if p > 0.0 else 0.0 for p in self._period_each)

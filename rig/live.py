@@ -257,6 +257,7 @@ class LiveRunner:
         # IMU sample is in.
         readers = loop.readable_fds()
         receiving = _Receivers(aloop, loop.imu.sample_waiting)
+        polled_in_tick, loop.poll_probes_in_tick = loop.poll_probes_in_tick, False
         for fd, calls in readers.items():
             aloop.add_reader(fd, receiving.on_readable, calls)
         try:
@@ -288,6 +289,7 @@ class LiveRunner:
             self.request_stop(f"error: {type(err).__name__}")
         finally:
             receiving.active = False
+            loop.poll_probes_in_tick = polled_in_tick
             for fd in readers:
                 aloop.remove_reader(fd)
             loop.escs.stop()

@@ -265,6 +265,12 @@ class Loop:
         # Ticks per hand-over to the sink: 1 in real time (subscribers see every tick at
         # once); lockstep batches ticks to save a pipe write and a wake-up per tick.
         self.flush_every = 1
+        self.poll_probes_in_tick = True
+        """Poll the probes in the tick, before the command (lockstep: the twins deliver in
+        step). The real-time runner clears it: the probes are then received between ticks and
+        after each command, never between an IMU sample and its command (a 100 Hz burst of
+        probe frames decoded there made the latency tail); a sample that comes during a tick
+        reaches the next one, 1.25 ms later, and is fused at its own time stamp."""
         self.gyro_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.cfg = cfg
         self.imu, self.probes, self.escs = imu, probes, escs
@@ -445,7 +451,7 @@ class Loop:
         # Probes and ESC telemetry: whatever arrived since the last tick.
         new_probes = [
             s
-            for s in self.probes.latest()
+            for s in (self.probes.latest() if self.poll_probes_in_tick else self.probes.received())
             if s is not None and self._probe_seen.get(s.probe) != s.seq
         ]
         for s in new_probes:
@@ -534,6 +540,8 @@ class Loop:
         # 20 ms) before the command added most of a millisecond to those ticks' latency. The
         # watchdog sees it on the next tick, 1.25 ms later, against a timeout of 100s of ms.
         new_esc = self._esc_telemetry()
+        if not self.poll_probes_in_tick:
+            self.probes.latest()  # what came during this tick, for the next one
 
         # --- after the command: messages ------------------------------------------------
         self._seq += 1

@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 from fakes import DirectImu, NoProbes, QueueImu, RecordingEscs
 
-from drivers.base import MonotonicClock
+from drivers.base import MonotonicClock, ProbeArray
+from drivers.samples import ProbeSample
 from rig.config import RigConfig
 from rig.live import LiveRunner
 from rig.runtime import Loop
@@ -147,6 +148,75 @@ def test_rig_run_ends_with_a_row_per_go_and_the_log(
     assert [r[3] for r in rows] == ["3.000", "1.500"]  # peak error
     assert [r[5] for r in rows] == ["0.050", "0.050"]  # settle, from each go's own start
     assert out[-1].startswith(f"log: {log}")
+
+
+class _OrderedProbes(ProbeArray):
+    """Four probes: every poll hands out a new sample of probe 0 and is noted in ``order``."""
+
+    driver_name = "test-ordered"
+
+    def __init__(self, clock: MonotonicClock, order: list[str]) -> None:
+        super().__init__("probes", clock, 4)
+        self.order = order
+        self.polls = 0
+
+    async def _open_internal(self) -> None:
+        pass
+
+    async def _close_internal(self) -> None:
+        pass
+
+    def _poll_internal(self) -> list[ProbeSample]:
+        self.order.append("poll")
+        self.polls += 1
+        return [ProbeSample(self.clock.now_ns(), self.polls, 0, 1.0, 293.15)]
+
+
+class _OrderedEscs(RecordingEscs):
+    def __init__(self, clock: MonotonicClock, order: list[str]) -> None:
+        super().__init__(clock)
+        self.order = order
+
+    def _command_internal(self, thrust_N: tuple[float, float, float, float]) -> None:
+        self.order.append("command")
+        super()._command_internal(thrust_N)
+
+
+def _ordered(direct: bool) -> tuple[Loop, QueueImu, list[str]]:
+    order: list[str] = []
+    clock = MonotonicClock()
+    imu = DirectImu(clock) if direct else QueueImu(clock)
+    probes, escs = _OrderedProbes(clock, order), _OrderedEscs(clock, order)
+    loop = Loop(RigConfig(), imu, probes, escs, clock=clock, sink=None)
+    for dev in (imu, probes, escs):
+        dev._open = True
+    return loop, imu, order
+
+
+def test_in_lockstep_the_probes_are_polled_before_the_command() -> None:
+    loop, imu, order = _ordered(direct=False)
+    imu.push()
+    loop.process(imu.q.get_nowait())
+    assert order == ["poll", "command"]
+    assert loop._probe_seen == {0: 1}  # the tick's own sample
+
+
+@BOTH_WAYS
+async def test_in_real_time_the_probes_are_received_after_the_command(direct: bool) -> None:
+    """Nothing is polled between an IMU sample and its command (a burst of probe frames
+    decoded there made the latency tail): a sample that comes during a tick reaches the
+    next one."""
+    loop, imu, order = _ordered(direct)
+    runner = LiveRunner(loop)
+    run = asyncio.create_task(runner.run(max_duration_s=5.0))
+    await _feed(imu, 6)
+    runner.request_stop("test")
+    await run
+    ticks = runner.ticks
+    assert ticks >= 2 and order.count("poll") == ticks
+    assert all(order[i - 1] == "command" for i, x in enumerate(order) if x == "poll")
+    assert loop._probe_seen == {0: ticks - 1}  # each tick used the one before's sample
+    assert loop.poll_probes_in_tick  # as it was, after the run
 
 
 @BOTH_WAYS
