@@ -65,9 +65,9 @@ def _fmt_vec(v: tuple[float, ...]) -> str:
 # --- configuration --------------------------------------------------------------------------
 
 
-
 class WindDataError(ValueError):
     """A wind time series file is missing or malformed; the message names file and line."""
+
 
 @dataclass(frozen=True, slots=True)
 class SteadyWind:
@@ -186,9 +186,7 @@ class DrydenConfig:
 
     def __post_init__(self) -> None:
         if self.enabled and self.mean_wind_m_s <= 0.0:
-            raise ValueError(
-                f"mean_wind_m_s: must be > 0 when enabled, got {self.mean_wind_m_s:g}"
-            )
+            raise ValueError(f"mean_wind_m_s: must be > 0 when enabled, got {self.mean_wind_m_s:g}")
         d = _unit3(self.direction_W, "direction_W")
         if math.hypot(d[0], d[1]) < 1e-6:
             raise ValueError(
