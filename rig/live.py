@@ -256,7 +256,7 @@ class LiveRunner:
         # descriptor: the probes and the ESCs may share a bus), but never ahead of a tick whose
         # IMU sample is in.
         readers = loop.readable_fds()
-        receiving = _Receivers(aloop, loop.imu.sample_waiting)
+        receiving = _Receivers(aloop, loop.imu.sample_waiting, loop.fuse_received_probes)
         polled_in_tick, loop.poll_probes_in_tick = loop.poll_probes_in_tick, False
         for fd, calls in readers.items():
             aloop.add_reader(fd, receiving.on_readable, calls)
@@ -316,11 +316,18 @@ class _Receivers:
     up to a few hundred µs) between the sample's arrival and its tick, inside the tick's
     latency. While a sample waits, the decoding is queued behind the tick instead: the tick's
     task was woken first, so it runs (and commands the ESCs) before the frames are decoded,
-    which then reach the next tick."""
+    which then reach the next tick. After each receive, ``after`` runs (the Loop fuses the
+    probe samples it brought)."""
 
-    def __init__(self, aloop: asyncio.AbstractEventLoop, imu_waiting: Callable[[], bool]) -> None:
+    def __init__(
+        self,
+        aloop: asyncio.AbstractEventLoop,
+        imu_waiting: Callable[[], bool],
+        after: Callable[[], None],
+    ) -> None:
         self.aloop = aloop
         self.imu_waiting = imu_waiting
+        self.after = after
         self.active = True
         self.deferred = 0
         """Times a reader waited for a tick (for tests and diagnostics)."""
@@ -337,6 +344,7 @@ class _Receivers:
             return
         for call in calls:
             call()
+        self.after()
 
 
 __all__ = ["LiveResult", "LiveRunner"]

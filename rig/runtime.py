@@ -266,11 +266,13 @@ class Loop:
         # once); lockstep batches ticks to save a pipe write and a wake-up per tick.
         self.flush_every = 1
         self.poll_probes_in_tick = True
-        """Poll the probes in the tick, before the command (lockstep: the twins deliver in
-        step). The real-time runner clears it: the probes are then received between ticks and
-        after each command, never between an IMU sample and its command (a 100 Hz burst of
-        probe frames decoded there made the latency tail); a sample that comes during a tick
-        reaches the next one, 1.25 ms later, and is fused at its own time stamp."""
+        """Poll the probes and fuse their samples in the tick, before the command (lockstep:
+        the twins deliver in step). The real-time runner clears it: the probes are then
+        received between ticks and after each command, never between an IMU sample and its
+        command (a 100 Hz burst of probe frames decoded there made the latency tail), and
+        :meth:`fuse_received_probes` fuses each sample as it is received, at its own time
+        stamp; the tick only predicts the estimate forward to its IMU sample. A sample that
+        comes during a tick reaches the next one, 1.25 ms later."""
         self.gyro_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.cfg = cfg
         self.imu, self.probes, self.escs = imu, probes, escs
@@ -324,6 +326,12 @@ class Loop:
         self._pending_events: list[SupervisorEvent] = []
         self.last_output: ControlOutput | None = None
         self.last_wind: WindEstimate | None = None
+        # Real time: the samples fused since the last tick (its ProbeMsgs), how many of them
+        # the estimator used and rejected (its WindMsg), and the body rate it took for them.
+        self._fused: list[ProbeSample] = []
+        self._fused_used = 0
+        self._fused_rejected = 0
+        self._last_w: tuple[float, float, float] = (0.0, 0.0, 0.0)
         names = [p.name for p in cfg.probe]
         self._probe_names = names
 
@@ -448,18 +456,13 @@ class Loop:
             w_meas = (w_meas[0] - gb[0], w_meas[1] - gb[1], w_meas[2] - gb[2])
         wx, wy, wz = float(w_meas[0]), float(w_meas[1]), float(w_meas[2])
 
-        # Probes and ESC telemetry: whatever arrived since the last tick.
-        new_probes = [
-            s
-            for s in (self.probes.latest() if self.poll_probes_in_tick else self.probes.received())
-            if s is not None and self._probe_seen.get(s.probe) != s.seq
-        ]
-        for s in new_probes:
-            self._probe_seen[s.probe] = s.seq
-            self._probe_last_ns[s.probe] = s.t_ns
-            self._last_probe_ns = (
-                s.t_ns if self._last_probe_ns is None else max(self._last_probe_ns, s.t_ns)
-            )
+        # Probes: whatever arrived since the last tick (in real time, already fused).
+        polled = self.poll_probes_in_tick
+        if polled:
+            new_probes = self._note_probes(self.probes.latest())
+        else:
+            new_probes, self._fused = self._fused, []
+        self._last_w = (wx, wy, wz)
         if self._probe_last_ns:
             self._watch_probes(t_s)
         dev = imu.device_time_ns
@@ -481,11 +484,10 @@ class Loop:
             if self.fault_hook is not None:
                 extra_ns = self.fault_hook()
             if self.wind is not None:
-                readings = [
-                    ProbeReading(p.probe, self.t_s(p.t_ns), p.differential_pressure_Pa)
-                    for p in new_probes
-                ]
-                est = self.wind.update(t_s, readings, w_meas)
+                if polled:
+                    est = self.wind.update(t_s, self._readings(new_probes), w_meas)
+                else:
+                    est = self.wind.update(t_s, (), w_meas)
                 self.last_wind = est
             use_ff = (
                 self.params.flow_sensing
@@ -540,8 +542,17 @@ class Loop:
         # 20 ms) before the command added most of a millisecond to those ticks' latency. The
         # watchdog sees it on the next tick, 1.25 ms later, against a timeout of 100s of ms.
         new_esc = self._esc_telemetry()
-        if not self.poll_probes_in_tick:
+        if not polled:
+            if est is not None and (self._fused_used or self._fused_rejected):
+                # The tick's estimate counts the samples fused since the last one.
+                est = self.last_wind = replace(
+                    est,
+                    n_used=est.n_used + self._fused_used,
+                    n_rejected=est.n_rejected + self._fused_rejected,
+                )
+            self._fused_used = self._fused_rejected = 0
             self.probes.latest()  # what came during this tick, for the next one
+            self.fuse_received_probes()
 
         # --- after the command: messages ------------------------------------------------
         self._seq += 1
@@ -555,6 +566,47 @@ class Loop:
             self._pending_events.clear()
             return
         self.put_tick(sink, imu, t_s, seq, state, control, new_probes, new_esc, est)
+
+    def _note_probes(self, latest: tuple[ProbeSample | None, ...]) -> list[ProbeSample]:
+        """The samples of ``latest`` not seen before, into the probe watchdog's state."""
+        new = [s for s in latest if s is not None and self._probe_seen.get(s.probe) != s.seq]
+        for s in new:
+            self._probe_seen[s.probe] = s.seq
+            self._probe_last_ns[s.probe] = s.t_ns
+            self._last_probe_ns = (
+                s.t_ns if self._last_probe_ns is None else max(self._last_probe_ns, s.t_ns)
+            )
+        return new
+
+    def _readings(self, samples: list[ProbeSample]) -> list[ProbeReading]:
+        return [
+            ProbeReading(p.probe, self.t_s(p.t_ns), p.differential_pressure_Pa) for p in samples
+        ]
+
+    def fuse_received_probes(self) -> None:
+        """Real time: fuse the probe samples received since the last call into the wind
+        estimate now, each at its own time stamp, with the last tick's body rate; the next
+        tick logs them and predicts the estimate forward to its IMU sample. The real-time
+        runner calls it after each CAN receive between ticks, and the tick after its command,
+        so that a burst's fusion (25-30 µs for four samples) is never between an IMU sample
+        and its command. An estimator error stops the motors, as in the tick. Before the
+        first tick (which sets the log's time origin) it leaves the samples to the next call."""
+        if self._t0_ns is None:
+            return
+        new = self._note_probes(self.probes.received())
+        if not new:
+            return
+        self._fused += new
+        if self.wind is None:
+            return
+        t_s = self.t_s(self.clock.now_ns())
+        try:
+            est = self.wind.update(t_s, self._readings(new), self._last_w)
+        except Exception as err:  # as a controller error: the motors stop
+            self.supervisor.failsafe(t_s, f"wind estimator error: {type(err).__name__}: {err}")
+            return
+        self._fused_used += est.n_used
+        self._fused_rejected += est.n_rejected
 
     def _go_edge(self) -> None:
         """The stand was given to the controller, or taken from it: a new go begins with the

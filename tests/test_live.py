@@ -8,14 +8,18 @@ import os
 import signal
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import pytest
 from fakes import DirectImu, NoProbes, QueueImu, RecordingEscs
 
+from control.estimator import WindEstimate, WindEstimator
 from drivers.base import MonotonicClock, ProbeArray
 from drivers.samples import ProbeSample
 from rig.config import RigConfig
+from rig.dryrun import probe_models
 from rig.live import LiveRunner
+from rig.messages import EventMsg, ProbeMsg, WindMsg
 from rig.runtime import Loop
 from rig.supervisor import Mode, Preflight, PreflightCheck, Supervisor
 
@@ -215,8 +219,79 @@ async def test_in_real_time_the_probes_are_received_after_the_command(direct: bo
     ticks = runner.ticks
     assert ticks >= 2 and order.count("poll") == ticks
     assert all(order[i - 1] == "command" for i, x in enumerate(order) if x == "poll")
-    assert loop._probe_seen == {0: ticks - 1}  # each tick used the one before's sample
+    assert loop._probe_seen == {0: ticks}  # the last one noted after the last command
     assert loop.poll_probes_in_tick  # as it was, after the run
+
+
+class _SpyEstimator(WindEstimator):
+    """A wind estimator that notes in ``order`` how many samples each update fuses."""
+
+    def __init__(self, order: list[str], fail: bool = False) -> None:
+        super().__init__(probe_models(RigConfig()), RigConfig().estimator)
+        self.order = order
+        self.fail = fail
+
+    def update(self, t_s: float, samples: Any = (), *args: Any, **kw: Any) -> WindEstimate:
+        self.order.append(f"fuse {len(samples)}")
+        if samples and self.fail:
+            raise ArithmeticError("a test's broken filter")
+        return super().update(t_s, samples, *args, **kw)
+
+
+class _Sink:
+    def __init__(self) -> None:
+        self.got: list[tuple[str, Any]] = []
+        self.dropped = 0
+
+    def put(self, topic: str, msg: Any, t_ns: int) -> None:
+        self.got.append((topic, msg))
+
+    def flush(self) -> None:
+        pass
+
+
+@BOTH_WAYS
+async def test_in_real_time_each_probe_sample_is_fused_once_outside_the_tick(
+    direct: bool,
+) -> None:
+    """The tick between an IMU sample and its command only predicts the wind estimate (no
+    sample is fused there); each sample is fused once, as it is received, and logged with the
+    next tick, whose wind message counts it."""
+    loop, imu, order = _ordered(direct)
+    loop.wind = _SpyEstimator(order)
+    loop.sink = sink = _Sink()
+    runner = LiveRunner(loop)
+    run = asyncio.create_task(runner.run(max_duration_s=5.0))
+    await _feed(imu, 6)
+    runner.request_stop("test")
+    await run
+    ticks = runner.ticks
+    assert ticks >= 2
+    # Each tick: a predict-only update, the command, the poll and the fusion of its sample;
+    # then the stop on the way out.
+    n = 4 * ticks
+    assert order[:n] == ["fuse 0", "command", "poll", "fuse 1"] * ticks
+    assert set(order[n:]) == {"command"}
+    probes = [m for t, m in sink.got if t == ProbeMsg.TOPIC]
+    winds = [m for t, m in sink.got if t == WindMsg.TOPIC]
+    assert [p.seq for p in probes] == list(range(1, ticks))  # each once, by the next tick
+    assert [w.n_used + w.n_rejected for w in winds] == [0] + [1] * (ticks - 1)
+
+
+@BOTH_WAYS
+async def test_an_estimator_error_between_ticks_stops_the_motors(direct: bool) -> None:
+    loop, imu, order = _ordered(direct)
+    loop.wind = _SpyEstimator(order, fail=True)
+    loop.sink = sink = _Sink()
+    runner = LiveRunner(loop)
+    run = asyncio.create_task(runner.run(max_duration_s=5.0))
+    await _feed(imu, 3)
+    runner.request_stop("test")
+    await run
+    assert loop.supervisor.mode is Mode.FAILSAFE
+    ev = next(e for e in loop.supervisor.events if e.mode == "FAILSAFE")
+    assert ev.reason.endswith("wind estimator error: ArithmeticError: a test's broken filter")
+    assert any(t == EventMsg.TOPIC and m.reason == ev.reason for t, m in sink.got)  # logged
 
 
 @BOTH_WAYS

@@ -109,15 +109,16 @@ async def test_virtual_bus_drivers_have_no_descriptor() -> None:
 async def test_can_decoding_waits_behind_a_tick_whose_imu_sample_is_in() -> None:
     """A CAN reader that becomes ready while an IMU sample waits for its tick decodes after
     the tick (which was woken first), not between the sample and its command; otherwise at
-    once. After the run has ended, a reader that was waiting does nothing."""
+    once; each receive is followed by the Loop's fusion of what it brought. After the run has
+    ended, a reader that was waiting does nothing."""
     from rig.live import _Receivers
 
     aloop = asyncio.get_running_loop()
     order: list[str] = []
     waiting = [False]
-    rx = _Receivers(aloop, lambda: waiting[0])
+    rx = _Receivers(aloop, lambda: waiting[0], lambda: order.append("fuse"))
     rx.on_readable([lambda: order.append("decode now")])
-    assert order == ["decode now"] and rx.deferred == 0
+    assert order == ["decode now", "fuse"] and rx.deferred == 0
 
     # The IMU sample is in and its tick's task has been woken (scheduled) already.
     waiting[0] = True
@@ -126,14 +127,14 @@ async def test_can_decoding_waits_behind_a_tick_whose_imu_sample_is_in() -> None
     aloop.call_soon(tick.set_result, None)
     await asyncio.sleep(0)  # the tick's wake-up is now queued
     rx.on_readable([lambda: order.append("decode after")])
-    assert rx.deferred == 1 and order == ["decode now"]
+    assert rx.deferred == 1 and order == ["decode now", "fuse"]
     await asyncio.sleep(0.01)
-    assert order == ["decode now", "tick", "decode after"]
+    assert order == ["decode now", "fuse", "tick", "decode after", "fuse"]
 
     rx.on_readable([lambda: order.append("too late")])
     rx.active = False
     await asyncio.sleep(0.01)
-    assert order == ["decode now", "tick", "decode after"]
+    assert order == ["decode now", "fuse", "tick", "decode after", "fuse"]
 
 
 def test_the_vectornav_driver_says_when_a_sample_waits() -> None:
