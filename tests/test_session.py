@@ -208,6 +208,12 @@ async def test_dashboard_against_a_real_rig_over_zenoh(tmp_path: Path) -> None:
     from rig.dash.widgets import ModePanel
 
     cfg_path = _cfg(tmp_path)
+    # What is tested is the dashboard, not the IMU watchdog: a starved machine's late twin
+    # (the real-time dry run's FAILSAFE at 20 ms, a few runs in 40 on a slow 2-core one) must
+    # not end the run between ACTIVE and the e-stop. Real loss still stops it, in 100 ms.
+    text = cfg_path.read_text()
+    assert "imu_timeout_s = 0.005 " in text
+    cfg_path.write_text(text.replace("imu_timeout_s = 0.005 ", "imu_timeout_s = 0.1 "))
     cfg = load_config(cfg_path)
     log = tmp_path / "dash.mcap"
     proc = subprocess.Popen(
@@ -253,7 +259,10 @@ async def test_dashboard_against_a_real_rig_over_zenoh(tmp_path: Path) -> None:
                     await pilot.press("space")  # E-STOP
                     deadline = time.monotonic() + 20
                     while panel.view.mode != "ESTOP":
-                        assert proc.poll() is None, "the dry run ended before the e-stop landed"
+                        if proc.poll() is not None:
+                            # The dry run ends itself on the e-stop, at times before the
+                            # dashboard has drawn it: the log below says whether it landed.
+                            break
                         assert time.monotonic() < deadline, panel.view.mode
                         await pilot.pause(0.2)
     finally:
@@ -264,7 +273,9 @@ async def test_dashboard_against_a_real_rig_over_zenoh(tmp_path: Path) -> None:
     if self_stopped:
         assert any(e["mode"] == "FAILSAFE" and "IMU" in e["reason"] for e in events)
         return
-    estop = next(e for e in events if e["mode"] == "ESTOP" and e["kind"] == "transition")
+    estops = [e for e in events if e["mode"] == "ESTOP" and e["kind"] == "transition"]
+    assert estops, [e["reason"] for e in events if e["kind"] == "transition"]
+    estop = estops[0]
     assert "dashboard" in estop["reason"]
     # No tick drove the motors after the e-stop (the stop itself is sent on the way out).
     controls = [m.data for m in iter_messages(log, ["control"])]
