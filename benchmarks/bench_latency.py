@@ -19,6 +19,7 @@ from __future__ import annotations
 import base64
 import itertools
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -177,7 +178,98 @@ def _usual_frame_bytes() -> int:
     return n
 
 
+def bench_tick_to_command(n: int = 4000) -> list[str]:
+    """The work of one tick from its IMU sample to its ESC command (``Loop.process``, the
+    default configuration, devices that hand over what they are given), on ticks that bring
+    a burst of the four probes' samples and on ticks that bring none: with the burst polled
+    and fused in the tick, as lockstep runs do, and fused before the tick, as the real-time
+    runner does (``Loop.fuse_received_probes`` on receipt), side by side."""
+    import time
+
+    from control.estimator import WindEstimator
+    from drivers.base import EscBank, ImuDriver, MonotonicClock, ProbeArray
+    from drivers.samples import EscTelemetry, ImuSample, ProbeSample
+    from rig.config import RigConfig
+    from rig.dryrun import probe_models
+    from rig.runtime import Loop
+
+    pc = time.perf_counter_ns
+
+    class Imu(ImuDriver):
+        async def _open_internal(self) -> None: ...
+        async def _close_internal(self) -> None: ...
+        async def _read_internal(self) -> ImuSample:
+            raise NotImplementedError
+
+    class Probes(ProbeArray):
+        def __init__(self, clock: MonotonicClock) -> None:
+            super().__init__("probes", clock, 4)
+            self.burst: list[ProbeSample] = []
+
+        async def _open_internal(self) -> None: ...
+        async def _close_internal(self) -> None: ...
+        def _poll_internal(self) -> list[ProbeSample]:
+            out, self.burst = self.burst, []
+            return out
+
+    class Escs(EscBank):
+        t_cmd = 0
+
+        async def _open_internal(self) -> None: ...
+        async def _close_internal(self) -> None: ...
+        def _command_internal(self, thrust_N: tuple[float, float, float, float]) -> None:
+            self.t_cmd = pc()
+
+        def _poll_internal(self) -> list[EscTelemetry]:
+            return []
+
+    cfg = RigConfig()
+    lines = []
+    burst_median: dict[bool, float] = {}
+    for in_tick in (True, False):
+        clock = MonotonicClock()
+        imu, probes, escs = Imu("imu", clock), Probes(clock), Escs("escs", clock)
+        wind = WindEstimator(probe_models(cfg), cfg.estimator)
+        loop = Loop(cfg, imu, probes, escs, clock=clock, sink=None, wind=wind)
+        loop.poll_probes_in_tick = in_tick
+        for dev in (imu, probes, escs):
+            dev._open = True
+        got: dict[bool, list[float]] = {True: [], False: []}
+        for k in range(n):
+            burst = k % 8 == 0  # 100 Hz probes, 800 Hz IMU
+            now = clock.now_ns()
+            if burst:
+                dp = 30.0 + 1e-3 * (k % 97)
+                probes.burst = [
+                    ProbeSample(now, k, i, dp * (1, -1, 0.1, -0.1)[i], 293.0) for i in range(4)
+                ]
+                if not in_tick:  # received between ticks
+                    probes.latest()
+                    loop.fuse_received_probes()
+            w = (0.01 + 1e-6 * (k % 7), 0.0, 0.0)
+            sample = ImuSample(clock.now_ns(), k + 1, -1, (0.0, 0.0, 0.0, 1.0), w, (0.0, 0.0, 9.8))
+            t0 = pc()
+            loop.process(sample)
+            if k >= 400:  # warm
+                got[burst].append((escs.t_cmd - t0) / 1e3)
+        how = "fused in the tick (lockstep)" if in_tick else "fused on receipt (real time)"
+        burst_median[in_tick] = statistics.median(got[True])
+        for burst in (True, False):
+            xs = sorted(got[burst])
+            lines.append(
+                f"tick, IMU sample to ESC command, {'probe burst' if burst else 'no probes  '},"
+                f" {how:<29} median {statistics.median(xs):7.1f} us"
+                f"  p99 {_pct(xs, 0.99):7.1f} us"
+            )
+    lines.append(
+        "tick with a probe burst, fused on receipt / fused in the tick (median):"
+        f" {burst_median[False] / burst_median[True]:.2f}"
+    )
+    return lines
+
+
 def run() -> list[str]:
+    lines = bench_tick_to_command()
     d = float(os.environ.get("FLOWRIG_BENCH_LATENCY_S", "60"))
     prios = [int(x) for x in os.environ.get("FLOWRIG_BENCH_LATENCY_PRIORITIES", "0,50").split(",")]
-    return [_run(d, busy=busy, priority=p) for p in prios for busy in (False, True)]
+    return lines + [_run(d, busy=busy, priority=p) for p in prios for busy in (False, True)]
