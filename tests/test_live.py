@@ -197,6 +197,16 @@ def _ordered(direct: bool) -> tuple[Loop, QueueImu, list[str]]:
     return loop, imu, order
 
 
+async def _run_fed(loop: Loop, imu: QueueImu, n: int) -> LiveRunner:
+    """A real-time run of ``loop`` fed ``n`` IMU samples, then stopped."""
+    runner = LiveRunner(loop)
+    run = asyncio.create_task(runner.run(max_duration_s=5.0))
+    await _feed(imu, n)
+    runner.request_stop("test")
+    await run
+    return runner
+
+
 def test_in_lockstep_the_probes_are_polled_before_the_command() -> None:
     loop, imu, order = _ordered(direct=False)
     imu.push()
@@ -211,12 +221,7 @@ async def test_in_real_time_the_probes_are_received_after_the_command(direct: bo
     decoded there made the latency tail): a sample that comes during a tick reaches the
     next one."""
     loop, imu, order = _ordered(direct)
-    runner = LiveRunner(loop)
-    run = asyncio.create_task(runner.run(max_duration_s=5.0))
-    await _feed(imu, 6)
-    runner.request_stop("test")
-    await run
-    ticks = runner.ticks
+    ticks = (await _run_fed(loop, imu, 6)).ticks
     assert ticks >= 2 and order.count("poll") == ticks
     assert all(order[i - 1] == "command" for i, x in enumerate(order) if x == "poll")
     assert loop._probe_seen == {0: ticks}  # the last one noted after the last command
@@ -260,12 +265,7 @@ async def test_in_real_time_each_probe_sample_is_fused_once_outside_the_tick(
     loop, imu, order = _ordered(direct)
     loop.wind = _SpyEstimator(order)
     loop.sink = sink = _Sink()
-    runner = LiveRunner(loop)
-    run = asyncio.create_task(runner.run(max_duration_s=5.0))
-    await _feed(imu, 6)
-    runner.request_stop("test")
-    await run
-    ticks = runner.ticks
+    ticks = (await _run_fed(loop, imu, 6)).ticks
     assert ticks >= 2
     # Each tick: a predict-only update, the command, the poll and the fusion of its sample;
     # then the stop on the way out.
@@ -283,11 +283,7 @@ async def test_an_estimator_error_between_ticks_stops_the_motors(direct: bool) -
     loop, imu, order = _ordered(direct)
     loop.wind = _SpyEstimator(order, fail=True)
     loop.sink = sink = _Sink()
-    runner = LiveRunner(loop)
-    run = asyncio.create_task(runner.run(max_duration_s=5.0))
-    await _feed(imu, 3)
-    runner.request_stop("test")
-    await run
+    await _run_fed(loop, imu, 3)
     assert loop.supervisor.mode is Mode.FAILSAFE
     ev = next(e for e in loop.supervisor.events if e.mode == "FAILSAFE")
     assert ev.reason.endswith("wind estimator error: ArithmeticError: a test's broken filter")
