@@ -15,6 +15,7 @@ import pytest
 pytest.importorskip("numba")
 
 from rough import ROUGH, variant_config
+from rtconfig import patient_rig_toml
 from test_rerun_compiled import VARIANTS, commanded  # noqa: F401  # commanded: the fixture
 
 from rig.config import RigConfig
@@ -192,8 +193,11 @@ def realtime_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     tmp = tmp_path_factory.mktemp("rt")
     log = tmp / "rt.mcap"
+    cfg = tmp / "rig.toml"
+    cfg.write_text(patient_rig_toml())  # the test is of the re-run, not of the IMU watchdog
+    cmd = [sys.executable, "-m", "rig", "sim", "--realtime", "--duration", "2.5"]
     subprocess.run(
-        [sys.executable, "-m", "rig", "sim", "--realtime", "--duration", "2.5", "--log", str(log)],
+        [*cmd, "--config", str(cfg), "--log", str(log)],
         capture_output=True,
         text=True,
         timeout=180,

@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from rtconfig import patient_rig_toml
+
 from rig.calibration import load_calibration
 from rig.config import load_config
 from rig.logio import iter_messages
@@ -208,12 +210,8 @@ async def test_dashboard_against_a_real_rig_over_zenoh(tmp_path: Path) -> None:
     from rig.dash.widgets import ModePanel
 
     cfg_path = _cfg(tmp_path)
-    # What is tested is the dashboard, not the IMU watchdog: a starved machine's late twin
-    # (the real-time dry run's FAILSAFE at 20 ms, a few runs in 40 on a slow 2-core one) must
-    # not end the run between ACTIVE and the e-stop. Real loss still stops it, in 100 ms.
-    text = cfg_path.read_text()
-    assert "imu_timeout_s = 0.005 " in text
-    cfg_path.write_text(text.replace("imu_timeout_s = 0.005 ", "imu_timeout_s = 0.1 "))
+    # What is tested is the dashboard, not the IMU watchdog.
+    cfg_path.write_text(patient_rig_toml(cfg_path.read_text()))
     cfg = load_config(cfg_path)
     log = tmp_path / "dash.mcap"
     proc = subprocess.Popen(

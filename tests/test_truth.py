@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from rtconfig import patient_rig_toml
 
 from rig.logio import iter_messages
 from rig.report import load_run, summarize
@@ -78,7 +79,7 @@ def test_the_twin_never_waits_for_the_rig() -> None:
 def windy_realtime(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
     """A 2 s real-time dry run in steady wind of 3 m/s: its log and its JSON summary."""
     tmp = tmp_path_factory.mktemp("windy")
-    text = (Path(__file__).resolve().parent.parent / "rig.toml").read_text()
+    text = patient_rig_toml()  # the test is of the truth, not of the IMU watchdog
     still = "[wind.steady]\nvelocity_W_m_s = [0.0, 0.0, 0.0]\n"
     assert still in text
     cfg = tmp / "rig.toml"
