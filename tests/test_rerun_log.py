@@ -196,16 +196,23 @@ def realtime_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     cfg = tmp / "rig.toml"
     cfg.write_text(patient_rig_toml())  # the test is of the re-run, not of the IMU watchdog
     cmd = [sys.executable, "-m", "rig", "sim", "--realtime", "--duration", "2.5"]
-    subprocess.run(
-        [*cmd, "--config", str(cfg), "--log", str(log)],
-        capture_output=True,
-        text=True,
-        timeout=180,
-        cwd=tmp,
-        check=False,
-    )
+    # A run that a starved machine ended early leaves too short a log to test the re-run on:
+    # one more try, then the test fails with the run's own error.
+    for _ in range(2):
+        p = subprocess.run(
+            [*cmd, "--config", str(cfg), "--log", str(log)],
+            capture_output=True,
+            text=True,
+            timeout=180,
+            cwd=tmp,
+            check=False,
+        )
+        if p.returncode == 0:
+            break
     if not log.exists():
-        pytest.fail("the real-time dry run wrote no log")
+        pytest.fail(f"the real-time dry run wrote no log: {p.stderr.strip()[-300:]}")
+    if p.returncode != 0:
+        pytest.fail(f"the real-time dry run ended early, twice: {p.stderr.strip()[-300:]}")
     return log
 
 
