@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
@@ -20,3 +22,26 @@ def patient_rig_toml(text: str | None = None) -> str:
     text = (REPO / "rig.toml").read_text() if text is None else text
     assert _IMU_TIMEOUT in text
     return text.replace(_IMU_TIMEOUT, _PATIENT_IMU_TIMEOUT)
+
+
+def realtime_dry_run(
+    text: str, tmp: Path, duration_s: float, *extra: str, tries: int = 1
+) -> tuple[subprocess.CompletedProcess[str], Path]:
+    """``rig sim --realtime`` on the configuration ``text`` (written to ``tmp/rig.toml``),
+    logging to ``tmp/rt.mcap``: the last run and the log's path. A run that ended early is
+    tried again, up to ``tries`` runs in all."""
+    cfg, log = tmp / "rig.toml", tmp / "rt.mcap"
+    cfg.write_text(text)
+    cmd = [sys.executable, "-m", "rig", "sim", "--realtime", "--duration", f"{duration_s:g}"]
+    for _ in range(tries):
+        p = subprocess.run(
+            [*cmd, *extra, "--config", str(cfg), "--log", str(log)],
+            capture_output=True,
+            text=True,
+            timeout=180,
+            cwd=tmp,
+            check=False,
+        )
+        if p.returncode == 0:
+            break
+    return p, log

@@ -15,7 +15,7 @@ import pytest
 pytest.importorskip("numba")
 
 from rough import ROUGH, variant_config
-from rtconfig import patient_rig_toml
+from rtconfig import patient_rig_toml, realtime_dry_run
 from test_rerun_compiled import VARIANTS, commanded  # noqa: F401  # commanded: the fixture
 
 from rig.config import RigConfig
@@ -188,27 +188,11 @@ async def test_the_log_built_in_blocks_is_the_same(
 @pytest.fixture(scope="module")
 def realtime_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A real-time dry run's log: host-clock periods (uneven), latencies, missed samples."""
-    import subprocess
-    import sys
-
     tmp = tmp_path_factory.mktemp("rt")
-    log = tmp / "rt.mcap"
-    cfg = tmp / "rig.toml"
-    cfg.write_text(patient_rig_toml())  # the test is of the re-run, not of the IMU watchdog
-    cmd = [sys.executable, "-m", "rig", "sim", "--realtime", "--duration", "2.5"]
-    # A run that a starved machine ended early leaves too short a log to test the re-run on:
-    # one more try, then the test fails with the run's own error.
-    for _ in range(2):
-        p = subprocess.run(
-            [*cmd, "--config", str(cfg), "--log", str(log)],
-            capture_output=True,
-            text=True,
-            timeout=180,
-            cwd=tmp,
-            check=False,
-        )
-        if p.returncode == 0:
-            break
+    # The test is of the re-run, not of the IMU watchdog; and a run that a starved machine
+    # ended early leaves too short a log to test it on: one more try, then the test fails
+    # with the run's own error.
+    p, log = realtime_dry_run(patient_rig_toml(), tmp, 2.5, tries=2)
     if not log.exists():
         pytest.fail(f"the real-time dry run wrote no log: {p.stderr.strip()[-300:]}")
     if p.returncode != 0:

@@ -6,15 +6,13 @@ from __future__ import annotations
 import json
 import math
 import struct
-import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from rtconfig import patient_rig_toml
+from rtconfig import patient_rig_toml, realtime_dry_run
 
 from rig.logio import iter_messages
 from rig.report import load_run, summarize
@@ -82,18 +80,8 @@ def windy_realtime(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict
     text = patient_rig_toml()  # the test is of the truth, not of the IMU watchdog
     still = "[wind.steady]\nvelocity_W_m_s = [0.0, 0.0, 0.0]\n"
     assert still in text
-    cfg = tmp / "rig.toml"
-    cfg.write_text(text.replace(still, "[wind.steady]\nvelocity_W_m_s = [3.0, 0.0, 0.0]\n"))
-    log = tmp / "rt.mcap"
-    cmd = [sys.executable, "-m", "rig", "sim", "--realtime", "--duration", "2", "--json"]
-    p = subprocess.run(
-        [*cmd, "--config", str(cfg), "--log", str(log)],
-        capture_output=True,
-        text=True,
-        timeout=180,
-        cwd=tmp,
-        check=False,
-    )
+    windy = text.replace(still, "[wind.steady]\nvelocity_W_m_s = [3.0, 0.0, 0.0]\n")
+    p, log = realtime_dry_run(windy, tmp, 2.0, "--json")
     assert p.returncode == 0, p.stderr[-2000:]
     return log, json.loads(p.stdout.strip().splitlines()[-1])
 
