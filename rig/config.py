@@ -23,6 +23,7 @@ from drivers.twins import TwinFaults
 from rig import schema
 from rig.bus import BusConfig
 from rig.calibration import CalibrationConfig
+from rig.messages import DEFAULT_TF_RATE_HZ
 from rig.supervisor import SupervisorLimits
 from sim.params import StandParams
 from sim.sensors import SensorsConfig
@@ -214,6 +215,15 @@ class LogConfig:
             "unit": "B",
             "doc": "MCAP chunk size; bounds what a killed process loses",
             "ge": 1024,
+        },
+    )
+    tf_rate_hz: float = field(
+        default=DEFAULT_TF_RATE_HZ,
+        metadata={
+            "unit": "Hz",
+            "doc": "rate of the /tf frame transforms for Foxglove's 3D panel (the state topic"
+            " has every sample's attitude); 0 = none",
+            "ge": 0.0,
         },
     )
 

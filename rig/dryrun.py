@@ -182,6 +182,7 @@ def open_sink(
                 chunk_size=cfg.log.chunk_size_bytes,
                 metadata=log_metadata(cfg, mode),
                 attachments=_attachments(cfg),
+                tf_rate_hz=cfg.log.tf_rate_hz,
             )
         )
     return ProcessSink(
@@ -192,6 +193,7 @@ def open_sink(
         block_when_full=block,
         bus=cfg.bus if bus else None,
         rig_id=cfg.rig.id,
+        tf_rate_hz=cfg.log.tf_rate_hz,
         # Live runs log epoch nanoseconds; lockstep runs log simulated time from 0.
         log_time_offset_ns=0
         if mode in ("lockstep", "rerun")

@@ -65,6 +65,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import msgspec
 
 from drivers.errors import RigError
+from rig.messages import DEFAULT_TF_RATE_HZ
 
 if TYPE_CHECKING:
     from rig.bus import BusConfig, CommandServer, TelemetryPublisher
@@ -173,6 +174,7 @@ class ProcessSink:
         bus: BusConfig | None = None,
         rig_id: str = "stand1",
         log_time_offset_ns: int = 0,
+        tf_rate_hz: float = DEFAULT_TF_RATE_HZ,
     ) -> None:
         self.block_when_full = block_when_full
         self.bus = bus if bus is not None and bus.enabled else None
@@ -204,6 +206,7 @@ class ProcessSink:
                 self.bus,
                 rig_id,
                 log_time_offset_ns,
+                tf_rate_hz,
             ),
             name="flowrig-io",
             daemon=True,
@@ -703,6 +706,7 @@ def _io_main(
     bus_cfg: BusConfig | None = None,
     rig_id: str = "stand1",
     log_time_offset_ns: int = 0,
+    tf_rate_hz: float = DEFAULT_TF_RATE_HZ,
 ) -> None:
     """The I/O process: read batches until EOF, record and publish them, finish the log.
 
@@ -756,7 +760,11 @@ def _io_main(
     if log_path:
         try:
             recorder = Recorder(
-                Path(log_path), chunk_size=chunk_size, metadata=metadata, attachments=attachments
+                Path(log_path),
+                chunk_size=chunk_size,
+                metadata=metadata,
+                attachments=attachments,
+                tf_rate_hz=tf_rate_hz,
             )
         except OSError as err:
             write_failed(err)
@@ -790,7 +798,7 @@ def _io_main(
                             lt = t_ns + log_time_offset_ns
                             try:
                                 recorder.write_encoded(topic, cls, data, lt)
-                                if cls is StateMsg:
+                                if cls is StateMsg and recorder.transform_due(lt):
                                     recorder.write_transform(frame_transform_json(msg, lt), lt)
                             except OSError as err:
                                 write_failed(err)

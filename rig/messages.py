@@ -18,6 +18,8 @@ import msgspec
 from control.record import record
 
 FORMAT_VERSION = 1
+# Frame transforms on /tf per second of log time, by default (log.tf_rate_hz; rig.recorder).
+DEFAULT_TF_RATE_HZ = 100.0
 
 
 @record

@@ -10,10 +10,12 @@ The file is written by :class:`McapWriter`, a small writer of the MCAP format (t
 the ``mcap`` package, a hand-packed message record): the ``mcap`` package's writer spends
 about 8 µs on each message, and the I/O process writes some 5000 a second.
 
-Every :class:`rig.messages.StateMsg` is also written as a ``foxglove.FrameTransform`` on
-``/tf`` (parent ``world``, child ``stand``, rotation = the attitude quaternion of R_WB), so
-Foxglove's 3D panel shows the stand. Log times are taken as given: epoch ns in real time, sim
-ns in lockstep.
+The first :class:`rig.messages.StateMsg` in each ``1 / tf_rate_hz`` of log time (``log.tf_rate_hz``,
+100 Hz by default) is also written as a ``foxglove.FrameTransform`` on ``/tf`` (parent
+``world``, child ``stand``, rotation = the attitude quaternion of R_WB), so Foxglove's 3D panel
+shows the stand. The state topic keeps every sample's attitude; a frame transform per 800 Hz
+state only repeated it, at a tenth of the log's bytes, for a panel that draws at the screen's
+rate. Log times are taken as given: epoch ns in real time, sim ns in lockstep.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import math
 import struct
 import tempfile
 import zlib
@@ -50,7 +53,7 @@ from mcap.records import (
 )
 
 from rig import messages
-from rig.messages import StateMsg
+from rig.messages import DEFAULT_TF_RATE_HZ, StateMsg
 
 # zstd level 1, not the library's default 3: on flowrig's 64 KiB chunks of JSON it compresses
 # 1.5-1.9x faster to the same size (measured on a dry run's log: 31.24 MB at level 1 against
@@ -147,6 +150,8 @@ def frame_transform_json(state: StateMsg, log_time_ns: int) -> bytes:
 def frame_transforms_json(quaternions: list[Any], log_times_ns: list[int]) -> list[bytes]:
     """:func:`frame_transform_json` of many states: their quaternions (x, y, z, w) and times."""
     n = len(quaternions)
+    if n == 0:
+        return []
     stamps = map(_TfTime, *zip(*map(divmod, log_times_ns, repeat(1_000_000_000, n)), strict=True))
     tfs = map(
         _Tf,
@@ -157,6 +162,31 @@ def frame_transforms_json(quaternions: list[Any], log_times_ns: list[int]) -> li
         starmap(_TfQuaternion, quaternions),
     )
     return list(map(_TF_ENCODER.encode, tfs))
+
+
+def tf_period_ns(rate_hz: float) -> int:
+    """The span of log time that gets one ``/tf`` frame transform at ``rate_hz`` (0: none)."""
+    if rate_hz == 0.0:
+        return 0
+    if not (rate_hz > 0.0 and math.isfinite(rate_hz)):
+        raise ValueError(f"tf_rate_hz: must be >= 0 and finite, got {rate_hz!r}")
+    return max(1, round(1e9 / rate_hz))
+
+
+def transforms_due(log_times_ns: Any, period_ns: int, last_ns: int | None) -> Any:
+    """Which of a run of states (their log times, in order) get a ``/tf``: each that is the
+    first in its span of ``period_ns`` (log time // period_ns differs from the state's before,
+    whose log time is ``last_ns``, None for none). All False when ``period_ns`` is 0."""
+    t = np.asarray(log_times_ns, dtype=np.int64)
+    if period_ns == 0:
+        return np.zeros(t.shape, dtype=bool)
+    span = t // period_ns
+    before = np.empty_like(span)
+    before[1:] = span[:-1]
+    if t.size:
+        before[0] = span[0] - 1 if last_ns is None else last_ns // period_ns
+    due: Any = span != before
+    return due
 
 
 class _ChunkDurableFile(io.BufferedWriter):
@@ -713,8 +743,11 @@ class Recorder:
         chunk_size: int = 65536,
         metadata: dict[str, dict[str, str]] | None = None,
         attachments: dict[str, bytes] | None = None,
+        tf_rate_hz: float = DEFAULT_TF_RATE_HZ,
     ) -> None:
         self.path = path
+        self.tf_period_ns = tf_period_ns(tf_rate_hz)
+        self._last_state_ns: int | None = None
         path.parent.mkdir(parents=True, exist_ok=True)
         self._fh: IO[bytes] = _ChunkDurableFile(io.FileIO(path, "wb"))
         self._writer = McapWriter(self._fh, chunk_size=chunk_size, library="flowrig")
@@ -763,12 +796,29 @@ class Recorder:
     def write(
         self, topic: str, msg: Any, log_time_ns: int, publish_time_ns: int | None = None
     ) -> None:
-        """Append one message (and, for a state, its ``/tf`` frame transform).
+        """Append one message (and, for a state that :meth:`transform_due` says, its ``/tf``
+        frame transform).
 
         ``log_time_ns`` is when it was logged on the run's clock."""
         self.write_encoded(topic, type(msg), messages.encode(msg), log_time_ns, publish_time_ns)
-        if type(msg) is StateMsg:
+        if type(msg) is StateMsg and self.transform_due(log_time_ns):
             self.write_transform(frame_transform_json(msg, log_time_ns), log_time_ns)
+
+    def transform_due(self, log_time_ns: int) -> bool:
+        """Whether the state logged at ``log_time_ns`` (states in log order, each asked once)
+        gets a ``/tf``: the first in its span of ``tf_period_ns`` (:func:`transforms_due`)."""
+        period, last = self.tf_period_ns, self._last_state_ns
+        self._last_state_ns = log_time_ns
+        if period == 0:
+            return False
+        return last is None or log_time_ns // period != last // period
+
+    def transforms_due(self, log_times_ns: Any) -> Any:
+        """:meth:`transform_due` of each of a run of states at once."""
+        due = transforms_due(log_times_ns, self.tf_period_ns, self._last_state_ns)
+        if len(due):
+            self._last_state_ns = int(log_times_ns[-1])
+        return due
 
     def write_encoded(
         self,

@@ -4,7 +4,7 @@
 :meth:`rig.runtime.Loop.put_tick`, recorded by the I/O process) writes, message for message
 and byte for byte, from the arrays of :func:`rig.replay.compiled_run`:
 
-- per tick, in the Loop's order: the IMU sample, the state (and its ``/tf``), the control
+- per tick, in the Loop's order: the IMU sample, the state (and its ``/tf`` where due), the control
   output, the tick's new probe and ESC samples, the wind estimate, the events of the probe
   watch, the loop statistics every ``Loop.STATS_EVERY`` ticks; the logged calibrations between
   ticks, where the reference applies them;
@@ -46,7 +46,14 @@ from rig.messages import (
     encode,
     encode_many,
 )
-from rig.recorder import TF_TOPIC, Payloads, Recorder, frame_transforms_json
+from rig.recorder import (
+    TF_TOPIC,
+    Payloads,
+    Recorder,
+    frame_transforms_json,
+    tf_period_ns,
+    transforms_due,
+)
 from rig.replay import (
     SLOT_CONTROL,
     SLOT_ESC,
@@ -203,8 +210,15 @@ def build_messages(
             t_ns,
             tick_key + SLOT_STATE,
         )
-    if TF_TOPIC in want:
-        got[TF_TOPIC].add(frame_transforms_json(quats, t_ns.tolist()), t_ns, tick_key + SLOT_TF)
+    if TF_TOPIC in want:  # the states the recorder gives a frame transform (Recorder.write)
+        period = tf_period_ns(cfg.log.tf_rate_hz)
+        due = transforms_due(t_ns, period, int(run.t_ns[lo - 1]) if lo else None)
+        tf_t = t_ns[due]
+        got[TF_TOPIC].add(
+            frame_transforms_json([quats[i] for i in np.flatnonzero(due).tolist()], tf_t.tolist()),
+            tf_t,
+            tick_key[due] + SLOT_TF,
+        )
     if "control" in want:
         names = {code: name for name, code in SATURATION_CODES.items()}
         seg_mode = [names[int(c)] for c in cps[:, cc.CP_SATURATION].tolist()]
@@ -549,6 +563,7 @@ def write_log(run: KernelRun, cfg: RigConfig, path: Path) -> None:
                 chunk_size=cfg.log.chunk_size_bytes,
                 metadata=log_metadata(cfg, "rerun"),
                 attachments=_attachments(cfg),
+                tf_rate_hz=cfg.log.tf_rate_hz,
             )
         except OSError as err:
             raise LogError(f"{path}: cannot write the re-run's log: {err}") from err

@@ -272,14 +272,15 @@ def test_decimation_is_per_topic_and_instance_on_sample_time() -> None:
 
 
 def test_processsink_publishes_everything_it_records(tmp_path: Path) -> None:
-    """The I/O process records every message (no sequence gap), adds /tf, and publishes to a
-    RigClient in this process; it listens on loopback only."""
+    """The I/O process records every message (no sequence gap), adds /tf (for the first state
+    in each 10 ms), and publishes to a RigClient in this process; it listens on loopback
+    only."""
     cfg = local_cfg(telemetry_rate_hz=0.0)
     port = int(cfg.listen[0].rsplit(":", 1)[1])
     log = tmp_path / "bus.mcap"
     sink = ProcessSink(
         log, chunk_size=8192, metadata={"flowrig": {"mode": "test"}}, attachments={},
-        block_when_full=True, bus=cfg, rig_id=RIG,
+        block_when_full=True, bus=cfg, rig_id=RIG, tf_rate_hz=100.0,
     )  # fmt: skip
     got: Counter[str] = Counter()
     states: list[dict[str, Any]] = []
@@ -316,7 +317,11 @@ def test_processsink_publishes_everything_it_records(tmp_path: Path) -> None:
         by_topic.setdefault(m.topic, []).append(m.sequence)
         if m.topic == "/tf":
             tf.append(m.data)
-    for topic, count in (("imu", n), ("state", n), ("/tf", n), ("probes", n // 2), ("esc", n // 4)):
+    # states at 1.25 ms .. 5 s: the 10 ms spans 0 to 500 each have a first
+    n_tf = n * 1_250_000 // 10_000_000 + 1
+    for topic, count in (
+        ("imu", n), ("state", n), ("/tf", n_tf), ("probes", n // 2), ("esc", n // 4)
+    ):  # fmt: skip
         assert by_topic[topic] == list(range(1, count + 1)), topic
     assert tf[0]["parent_frame_id"] == "world" and tf[0]["child_frame_id"] == "stand"
     assert tf[0]["timestamp"] == {"sec": 0, "nsec": 1_250_000}

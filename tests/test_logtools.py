@@ -32,7 +32,7 @@ from pathlib import Path
 from rig.messages import StateMsg
 from rig.recorder import Recorder
 
-rec = Recorder(Path(sys.argv[1]), chunk_size=2048,
+rec = Recorder(Path(sys.argv[1]), chunk_size=2048, tf_rate_hz=800.0,  # a /tf for each state
                metadata={"flowrig": {"mode": "killed"}}, attachments={"rig.toml": b"[rig]"})
 i = 0
 while True:  # until SIGKILL
@@ -55,18 +55,25 @@ async def test_info_of_a_dry_run_log_with_frame_transforms(tmp_path: Path) -> No
     assert info["library"] == "flowrig" and {"flowrig", "config"} <= set(info["metadata"])
     ch = {c["topic"]: c for c in info["channels"]}
     warm = round(RigConfig().sim.warmup_s * 800)
-    for topic in ("state", "imu", "control", "/tf"):
+    for topic in ("state", "imu", "control"):
         assert ch[topic]["messages"] == s.ticks + warm, topic
         assert ch[topic]["sequence_gaps"] == 0 and ch[topic]["time_gaps"] == 0
         assert ch[topic]["period_s"] == pytest.approx(1.25e-3)
     assert ch["probes"]["period_s"] == pytest.approx(0.01)  # four probes share each instant
+    # One transform in each 10 ms of log time (log.tf_rate_hz = 100): the first state's.
+    assert RigConfig().log.tf_rate_hz == 100.0
+    assert ch["/tf"]["messages"] == (s.ticks + warm) // 8
+    assert ch["/tf"]["sequence_gaps"] == 0 and ch["/tf"]["period_s"] == pytest.approx(0.01)
     assert ch["/tf"]["schema"] == TF_SCHEMA_NAME and ch["state"]["schema"] == "flowrig.StateMsg"
     assert info["messages"] == sum(c["messages"] for c in info["channels"])
     assert info["duration_s"] == pytest.approx((info["end_ns"] - info["start_ns"]) * 1e-9)
     # The transforms follow the states, stamped with their log time, in Foxglove's schema.
     states = {m.log_time_ns: m.data for m in iter_messages(log, ["state"])}
     tfs = list(iter_messages(log, ["/tf"]))
-    for m in tfs[::100]:
+    spans = sorted(states)
+    firsts = [t for i, t in enumerate(spans) if i == 0 or t // 10**7 != spans[i - 1] // 10**7]
+    assert [m.log_time_ns for m in tfs] == firsts
+    for m in tfs[::10]:
         tf = m.data
         assert set(tf) == set(FRAME_TRANSFORM_SCHEMA["required"])
         assert tf["timestamp"]["sec"] * 10**9 + tf["timestamp"]["nsec"] == m.log_time_ns

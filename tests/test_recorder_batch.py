@@ -27,6 +27,8 @@ from rig.recorder import (
     _record,
     frame_transform_json,
     frame_transforms_json,
+    tf_period_ns,
+    transforms_due,
 )
 
 KINDS: list[tuple[str, Any]] = [
@@ -213,6 +215,7 @@ def _state(seq: int, q: tuple[Any, ...]) -> StateMsg:
 def test_frame_transforms_batch_matches_one_by_one() -> None:
     states = [_state(1, (0.1, -0.0, 0.5, 0.8)), _state(2, (1e-300, 2.5e17, 1, float("nan")))]
     times = [0, 1_234_567_890_123]
+    assert frame_transforms_json([], []) == []
     assert frame_transforms_json([s.quaternion_xyzw for s in states], times) == [
         frame_transform_json(s, t) for s, t in zip(states, times, strict=True)
     ]
@@ -227,3 +230,49 @@ def test_writer_hold_keeps_records_out_of_the_file(tmp_path: Path) -> None:
         held = w.release()
         assert fh.tell() == size and held
         w.discard_spool()
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(st.integers(0, 3_000_000), max_size=60),
+    st.integers(0, 4),
+    st.sampled_from([0.0, 100.0, 333.0, 800.0, 1e9]),
+)
+def test_transforms_due_at_once_is_one_by_one(steps: list[int], cut: int, rate: float) -> None:
+    """A run of states' /tf decisions array-wise (the re-run's log, in blocks) are the ones a
+    recorder makes state by state: the first state in each 1 / rate of log time, none at 0."""
+    times = list(np.cumsum([10**12, *steps]))  # epoch-like and non-decreasing
+    one = Recorder.__new__(Recorder)  # only its /tf state
+    one.tf_period_ns, one._last_state_ns = tf_period_ns(rate), None
+    expected = [one.transform_due(int(t)) for t in times]
+    period = tf_period_ns(rate)
+    at = min(cut, len(times))
+    got = [
+        *transforms_due(times[:at], period, None).tolist(),
+        *transforms_due(times[at:], period, int(times[at - 1]) if at else None).tolist(),
+    ]
+    assert got == expected
+    spans = [t // period for t in times] if period else []
+    assert sum(expected) == len(set(spans))  # one in each span that has a state
+    if rate == 1e9:
+        assert all(expected) or len(set(times)) < len(times)
+
+
+def test_tf_rate_zero_writes_no_transform_and_bad_rates_are_refused(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path / "none.mcap", tf_rate_hz=0.0)
+    for i in range(20):
+        rec.write("state", _state(i + 1, (0.0, 0.0, 0.0, 1.0)), i * 1_250_000)
+    rec.close()
+    assert rec.counts == {"state": 20}
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="tf_rate_hz"):
+            tf_period_ns(bad)
+
+
+def test_the_config_refuses_a_negative_tf_rate() -> None:
+    from drivers.errors import ConfigError
+    from rig.config import from_dict
+
+    with pytest.raises(ConfigError, match=r"log\.tf_rate_hz"):
+        from_dict({"log": {"tf_rate_hz": -5.0}})
+    assert from_dict({"log": {"tf_rate_hz": 0.0}}).log.tf_rate_hz == 0.0

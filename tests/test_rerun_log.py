@@ -87,6 +87,23 @@ async def test_new_log_equals_the_python_reruns(rough: Path, tmp_path: Path, var
         assert any(b"silent" in e for e in events) and any(b"back" in e for e in events)
 
 
+@pytest.mark.parametrize("rate", ["0.0", "333.0"])
+async def test_other_tf_rates(rough: Path, tmp_path: Path, rate: str) -> None:
+    """log.tf_rate_hz: none, or a span that is not a whole number of ticks; the new log's
+    /tf are the Python re-run's."""
+    config = variant_config(tmp_path, "tf", ("tf_rate_hz = 100.0", f"tf_rate_hz = {rate}"))
+    await rerun(rough, tmp_path / "ref.mcap", config=config, compiled=False)
+    got = await rerun(rough, tmp_path / "new.mcap", config=config)
+    assert got.engine == "compiled"
+    msgs = _same_log(tmp_path / "ref.mcap", tmp_path / "new.mcap")
+    n_tf = sum(m[0] == "/tf" for m in msgs)
+    n_state = sum(m[0] == "state" for m in msgs)
+    if rate == "0.0":
+        assert n_tf == 0
+    else:  # about one state in 2.4 (800 Hz over 333 Hz)
+        assert n_state / 3 < n_tf < n_state / 2
+
+
 @pytest.mark.parametrize("how", ["no fork", "the child fails"])
 async def test_without_the_forked_builder(
     rough: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, how: str
