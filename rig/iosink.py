@@ -255,6 +255,14 @@ class ProcessSink:
             last = self._declare(topic, type(msg))
         self._batch.append((last[1], t_ns, last[2](msg)))
 
+    def put_values(self, topic: str, cls: type[Any], values: tuple[Any, ...], t_ns: int) -> None:
+        """:meth:`put` of ``cls(*values)``, without building it: ``values`` are its fields in
+        order (what the I/O process builds its message from)."""
+        last = self._last.get(topic)
+        if last is None or last[0] is not cls:
+            last = self._declare(topic, cls)
+        self._batch.append((last[1], t_ns, values))
+
     def _declare(self, topic: str, cls: type[Any]) -> tuple[type[Any], int, Callable[[Any], Any]]:
         """The id and getter of (topic, class), declared to the I/O process the first time."""
         key = (topic, cls)

@@ -690,12 +690,24 @@ class Loop:
         est: WindEstimate | None,
     ) -> None:
         """Hand one tick's messages to the sink: the sample, state, control, the new probe and
-        ESC samples, the wind estimate, events, loop statistics every STATS_EVERY ticks."""
+        ESC samples, the wind estimate, events, loop statistics every STATS_EVERY ticks.
+
+        The messages built for the sink alone go to it as their fields, where it takes them
+        so (``put_values``: the I/O process's sink builds them itself), which saves building
+        each here (about 1 us a message, four a tick)."""
         t_ns = imu.t_ns
         put = sink.put
-        put(
+        values: Callable[[str, type[Any], tuple[Any, ...], int], None] | None
+        values = getattr(sink, "put_values", None)
+        if values is None:
+
+            def values(topic: str, cls: type[Any], fields: tuple[Any, ...], t: int) -> None:
+                put(topic, cls(*fields), t)
+
+        values(
             ImuMsg.TOPIC,
-            ImuMsg(
+            ImuMsg,
+            (
                 t_s,
                 imu.seq,
                 imu.device_time_ns,
@@ -709,9 +721,10 @@ class Loop:
         put(ControlMsg.TOPIC, control, t_ns)
         for p in new_probes:
             name = self._probe_names[p.probe] if p.probe < len(self._probe_names) else str(p.probe)
-            put(
+            values(
                 ProbeMsg.TOPIC,
-                ProbeMsg(
+                ProbeMsg,
+                (
                     self.t_s(p.t_ns),
                     p.seq,
                     p.probe,
@@ -722,9 +735,10 @@ class Loop:
                 p.t_ns,
             )
         for e in new_esc:
-            put(
+            values(
                 EscMsg.TOPIC,
-                EscMsg(
+                EscMsg,
+                (
                     self.t_s(e.t_ns),
                     e.index,
                     e.rpm,
@@ -737,9 +751,10 @@ class Loop:
             )
         if est is not None:
             truth = self.truth_wind_B() if self.truth_wind_B is not None else _NAN3
-            put(
+            values(
                 WindMsg.TOPIC,
-                WindMsg(
+                WindMsg,
+                (
                     t_s,
                     seq,
                     est.wind_B_m_s,
