@@ -1,4 +1,5 @@
-"""The record assembly of :meth:`rig.recorder.McapWriter.add_messages` in a numba kernel.
+"""The record assembly of :meth:`rig.recorder.McapWriter.add_messages` in a numba kernel, and
+the JSON arrays of payloads that rig.logcolumns decodes.
 
 A chunk's records are each message's 33-byte head followed by its payload. Joining them with
 ``bytes.join`` costs about half a microsecond per piece, and a re-run's log has two pieces per
@@ -62,4 +63,30 @@ payload i: ``lengths[i]`` bytes from ``starts[i]`` of ``second`` where ``in_seco
 of ``buf``); return the end position."""
 
 
-__all__ = ["assemble"]
+@njit(f"void({_RO}, i8[::1], i8[::1], u1[::1])", cache=True, nogil=True)
+def _json_array(
+    data: U8, starts: I64, ends: I64, out: U8
+) -> None:  # pragma: no cover - compiled; tests/test_logcolumns.py runs it
+    out[0] = 91  # [
+    pos = 1
+    for i in range(starts.shape[0]):
+        if i:
+            out[pos] = 44  # ,
+            pos += 1
+        s = starts[i]
+        n = ends[i] - s
+        out[pos : pos + n] = data[s : s + n]
+        pos += n
+    out[pos] = 93  # ]
+
+
+def json_array(data: U8, starts: I64, ends: I64) -> U8:
+    """The JSON array of the payloads ``data[starts[i]:ends[i]]``: ``[``, the payloads
+    joined by commas, ``]`` (what ``b"[" + b",".join(...) + b"]"`` gives), in a new array."""
+    n = len(starts)
+    out = np.empty(int((ends - starts).sum()) + max(n - 1, 0) + 2, dtype=np.uint8)
+    _json_array(data, starts, ends, out)
+    return out
+
+
+__all__ = ["assemble", "json_array"]

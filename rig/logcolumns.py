@@ -116,17 +116,37 @@ def _column_plan(path: Path) -> _Plan | None:
     return plan
 
 
+def _join_py(data: Any, view: memoryview, starts: Any, ends: Any) -> bytes:
+    payloads = map(view.__getitem__, map(slice, starts.tolist(), ends.tolist()))
+    return b"[" + b",".join(payloads) + b"]"
+
+
+def _joiner() -> Callable[[Any, memoryview, Any, Any], Any]:
+    """The JSON array of payloads ``data[starts[i]:ends[i]]``: numba's copy (rig.chunkjit),
+    or Python's bytes.join, the same bytes. On a 60 s log's IMU, probe and ESC payloads the
+    copies took 0.03 s against 0.07-0.14 s for the joins."""
+    try:
+        from rig.chunkjit import json_array
+    except ImportError:  # no numba
+        return _join_py
+    return lambda data, _view, starts, ends: json_array(data, starts, ends)
+
+
 def read_columns(
     path: Path,
     topics: tuple[str, ...],
     decoders: dict[str, Callable[[Any], Any]],
     plan: _Plan | None = None,
+    *,
+    compiled: bool = False,
 ) -> dict[str, _Topic] | None:
     """``topics`` of a log whose every chunk has trusted message indexes (of ``plan``, read
     from the file when not given); None for any other log (or an index that points outside
     its chunk). ``decoders[topic]`` decodes a JSON array of the topic's payloads into a list
     (a msgspec decoder of typed records). A topic's ticks are positions among the "imu"
-    messages: all -1 when "imu" is not among ``topics``."""
+    messages: all -1 when "imu" is not among ``topics``. ``compiled``: gather the payloads
+    with numba (rig.chunkjit, where installed), for callers that have loaded it anyway (the
+    re-run): importing it would lengthen a report's start more than it saves."""
     import numpy as np
 
     if plan is None:
@@ -167,10 +187,7 @@ def read_columns(
             end = start + 9 + size
             if bool((size < _MSG.size).any()) or bool((end > limit).any()):
                 return False
-            payload = b",".join(
-                map(view.__getitem__, map(slice, (start + _MSG_DATA).tolist(), end.tolist()))
-            )
-            recs[topic].extend(decode[topic](b"[" + payload + b"]"))
+            recs[topic].extend(decode[topic](join(data, view, start + _MSG_DATA, end)))
             chunk_no = np.repeat(np.array(batch_chunk, dtype=np.int64)[where], counts)
             keys[topic].append((chunk_no << 40) + offsets)
             stamps[topic].append(entry[:, 0].astype(np.int64))
@@ -179,6 +196,7 @@ def read_columns(
         batch_chunk.clear()
         return True
 
+    join = _joiner() if compiled else _join_py
     held = 0
     for ci, (a, b, indexes, _trusted) in enumerate(chunks):
         _start, _end, usize, _crc = _CHUNK.unpack_from(buf, a)

@@ -744,8 +744,10 @@ def _read_columns(
     plan: _Plan | None = None,
     decoders: dict[str, Callable[[Any], Any]] | None = None,
 ) -> dict[str, _Topic] | None:
-    """:func:`rig.logcolumns.read_columns` with the re-run's decoders by default."""
-    return read_columns(path, topics, _COLUMN_DECODERS if decoders is None else decoders, plan)
+    """:func:`rig.logcolumns.read_columns` with the re-run's decoders by default (and its
+    payloads gathered by numba, which the compiled re-run loads)."""
+    chosen = _COLUMN_DECODERS if decoders is None else decoders
+    return read_columns(path, topics, chosen, plan, compiled=True)
 
 
 def _logged_commands(path: Path, plan: _Plan) -> Any:
