@@ -27,12 +27,20 @@ def main(argv: list[str]) -> int:
         f"flowrig benchmarks on {platform.python_implementation()} {platform.python_version()}, "
         f"{platform.machine()}, {time.strftime('%Y-%m-%d %H:%M')}"
     )
+    print(_reference("before"))
     for name in names:
         print(f"\n== {name}")
         mod = importlib.import_module(SUITES[name])
         for line in mod.run():
             print(line)
+        print(_reference(f"after {name}"))
     return 0
+
+
+def _reference(when: str) -> str:
+    from benchmarks.common import machine_reference_s
+
+    return f"machine reference ({when}): 10M Python additions in {machine_reference_s():.2f} s"
 
 
 if __name__ == "__main__":

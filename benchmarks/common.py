@@ -36,3 +36,21 @@ def time_call(name: str, fn: Callable[[], object], n: int = 2000, warmup: int = 
     samples.sort()
     med = statistics.median(samples)
     return Timing(name, n, med, samples[int(0.99 * (n - 1))], 1e6 / (sum(samples) / n))
+
+
+_REFERENCE_CODE = "s = 0\nfor i in range(3_000_000):\n    s += i\n"
+
+
+def machine_reference_s() -> float:
+    """Seconds for 10 million additions in a Python loop on module globals (what
+    ``python3 -c "s=0\nfor i in range(10_000_000): s+=i"`` times; here the best of three
+    runs of 3 million, scaled): how fast this machine runs Python just now. Figures taken
+    minutes apart on a shared machine are comparable only with it beside them (on the slow
+    days of sessions 11 and 12 that command took 1.8-2.8 s)."""
+    code = compile(_REFERENCE_CODE, "<reference>", "exec")
+    best = float("inf")
+    for _ in range(3):
+        t = time.perf_counter()
+        exec(code, {})  # a fixed loop, timed
+        best = min(best, time.perf_counter() - t)
+    return best * 10 / 3
