@@ -813,13 +813,6 @@ class Recorder:
             return False
         return last is None or log_time_ns // period != last // period
 
-    def transforms_due(self, log_times_ns: Any) -> Any:
-        """:meth:`transform_due` of each of a run of states at once."""
-        due = transforms_due(log_times_ns, self.tf_period_ns, self._last_state_ns)
-        if len(due):
-            self._last_state_ns = int(log_times_ns[-1])
-        return due
-
     def write_encoded(
         self,
         topic: str,
