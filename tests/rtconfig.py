@@ -6,22 +6,28 @@ import subprocess
 import sys
 from pathlib import Path
 
+from rig.campaign_proc import CAMPAIGN_IMU_TIMEOUT_S, CAMPAIGN_MAX_OVERRUNS
+
 REPO = Path(__file__).resolve().parent.parent
 
 
-# The shipped rig.toml's IMU watchdog line, and the one for real-time dry runs whose test is
-# not of the watchdog: a starved 2-core machine's late twin (a 20 ms FAILSAFE in the real-time
-# dry run) must not end them early. Real IMU loss still stops them, in 100 ms.
+# The shipped rig.toml's IMU watchdog and overrun lines, and those for real-time dry runs whose
+# test is not of those watchdogs: a starved 2-core machine's late twin (a 20 ms FAILSAFE in the
+# real-time dry run) or its slow ticks (five overruns in a row) must not end them early. The
+# limits are the fault campaign's (rig.campaign_proc). Real IMU loss still stops them, in 100 ms.
 _IMU_TIMEOUT = "imu_timeout_s = 0.005 "
-_PATIENT_IMU_TIMEOUT = "imu_timeout_s = 0.1 "
+_PATIENT_IMU_TIMEOUT = f"imu_timeout_s = {CAMPAIGN_IMU_TIMEOUT_S:g} "
+_OVERRUNS = "max_overruns = 5\n"
+_PATIENT_OVERRUNS = f"max_overruns = {CAMPAIGN_MAX_OVERRUNS}\n"
 
 
 def patient_rig_toml(text: str | None = None) -> str:
     """The shipped rig.toml's text (or ``text``, an edited copy of it) with the IMU watchdog
-    at 100 ms, for real-time dry runs in tests that are not of the watchdog."""
+    at 100 ms and 80 overruns in a row, for real-time dry runs in tests that are not of those
+    watchdogs."""
     text = (REPO / "rig.toml").read_text() if text is None else text
-    assert _IMU_TIMEOUT in text
-    return text.replace(_IMU_TIMEOUT, _PATIENT_IMU_TIMEOUT)
+    assert _IMU_TIMEOUT in text and _OVERRUNS in text
+    return text.replace(_IMU_TIMEOUT, _PATIENT_IMU_TIMEOUT).replace(_OVERRUNS, _PATIENT_OVERRUNS)
 
 
 def realtime_dry_run(

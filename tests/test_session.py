@@ -29,12 +29,14 @@ def _free_port() -> int:
 def _cfg(tmp: Path) -> Path:
     """The shipped rig.toml with the bus on a free loopback port (tests may run side by side),
     and SCHED_FIFO for the rig and its twin where this user may have it, as on the stand's
-    computer: a loaded CI machine then cannot starve the twin past a preflight."""
+    computer: a loaded CI machine then cannot starve the twin past a preflight. These tests are
+    not of the IMU and overrun watchdogs, which a starved machine trips on its own (a CI run
+    on a slow machine stopped this file's dry run in FAILSAFE): their limits are patient."""
     from rig.campaign_proc import campaign_priority
     from rig.config import RigConfig
 
     p = tmp / "rig.toml"
-    text = (REPO / "rig.toml").read_text()
+    text = patient_rig_toml()
     assert "tcp/127.0.0.1:7447" in text and "realtime_priority = 0 " in text
     text = text.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{_free_port()}")
     prio = campaign_priority(RigConfig())
@@ -209,9 +211,7 @@ async def test_dashboard_against_a_real_rig_over_zenoh(tmp_path: Path) -> None:
     from rig.dash import DashApp, ZenohLink
     from rig.dash.widgets import ModePanel
 
-    cfg_path = _cfg(tmp_path)
-    # What is tested is the dashboard, not the IMU watchdog.
-    cfg_path.write_text(patient_rig_toml(cfg_path.read_text()))
+    cfg_path = _cfg(tmp_path)  # patient watchdogs: what is tested is the dashboard
     cfg = load_config(cfg_path)
     log = tmp_path / "dash.mcap"
     proc = subprocess.Popen(

@@ -77,11 +77,12 @@ def test_the_twin_never_waits_for_the_rig() -> None:
 def windy_realtime(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
     """A 2 s real-time dry run in steady wind of 3 m/s: its log and its JSON summary."""
     tmp = tmp_path_factory.mktemp("windy")
-    text = patient_rig_toml()  # the test is of the truth, not of the IMU watchdog
+    text = patient_rig_toml()  # the test is of the truth, not of the watchdogs
     still = "[wind.steady]\nvelocity_W_m_s = [0.0, 0.0, 0.0]\n"
     assert still in text
     windy = text.replace(still, "[wind.steady]\nvelocity_W_m_s = [3.0, 0.0, 0.0]\n")
-    p, log = realtime_dry_run(windy, tmp, 2.0, "--json")
+    # A run that a starved machine ended early: one more try, then the run's own error.
+    p, log = realtime_dry_run(windy, tmp, 2.0, "--json", tries=2)
     assert p.returncode == 0, p.stderr[-2000:]
     return log, json.loads(p.stdout.strip().splitlines()[-1])
 
