@@ -1,4 +1,5 @@
-"""The shipped rig.toml for real-time dry runs in tests that are not of the IMU watchdog."""
+"""The shipped rig.toml for real-time dry runs in tests that are not of the IMU and overrun
+watchdogs, and the dry run itself (tried again when a starved machine ended it early)."""
 
 from __future__ import annotations
 
