@@ -522,7 +522,10 @@ async def test_status_seeds_the_toggles() -> None:
     async with app.run_test(size=SIZE) as pilot:
         await wait_until(pilot, lambda: app._status_at is not None)
         await pilot.press("f", "s")
-        await wait_until(pilot, sent_at_least(link, 2))
+        # The fake records a command before the app has handled its reply; replies are handled
+        # in order, so once the second one shows, the first one's effect is in place.
+        panel = app.query_one(EventPanel)
+        await wait_until(pilot, lambda: panel.view.status.startswith("saturation: accepted"))
         assert link.sent == [
             ("flow_sensing", {"enabled": True}),
             ("saturation", {"mode": "prioritized"}),
