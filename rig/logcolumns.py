@@ -91,11 +91,14 @@ def _plan(
 @dataclass(slots=True)
 class _Topic:
     """One topic's messages in file order: the tick each belongs to (the last IMU message
-    before it; -1 before the first), log times (int64 arrays) and decoded records."""
+    before it; -1 before the first), log times, places in the file (int64 arrays that order
+    the messages of all topics: chunk number << 40 plus offset in the chunk) and decoded
+    records (none for a topic only located)."""
 
     tick: Any
     t_ns: Any
     recs: list[Any]
+    key: Any
 
 
 # Decompressed chunk bytes decoded together: one JSON-array decode per channel and batch.
@@ -139,6 +142,7 @@ def read_columns(
     plan: _Plan | None = None,
     *,
     compiled: bool = False,
+    located: tuple[str, ...] = (),
 ) -> dict[str, _Topic] | None:
     """``topics`` of a log whose every chunk has trusted message indexes (of ``plan``, read
     from the file when not given); None for any other log (or an index that points outside
@@ -146,7 +150,9 @@ def read_columns(
     (a msgspec decoder of typed records). A topic's ticks are positions among the "imu"
     messages: all -1 when "imu" is not among ``topics``. ``compiled``: gather the payloads
     with numba (rig.chunkjit, where installed), for callers that have loaded it anyway (the
-    re-run): importing it would lengthen a report's start more than it saves."""
+    re-run): importing it would lengthen a report's start more than it saves. The topics of
+    ``located`` (among ``topics``) are found, not decoded: their records are empty, and they
+    need no decoder."""
     import numpy as np
 
     if plan is None:
@@ -187,7 +193,8 @@ def read_columns(
             end = start + 9 + size
             if bool((size < _MSG.size).any()) or bool((end > limit).any()):
                 return False
-            recs[topic].extend(decode[topic](join(data, view, start + _MSG_DATA, end)))
+            if topic not in located:
+                recs[topic].extend(decode[topic](join(data, view, start + _MSG_DATA, end)))
             chunk_no = np.repeat(np.array(batch_chunk, dtype=np.int64)[where], counts)
             keys[topic].append((chunk_no << 40) + offsets)
             stamps[topic].append(entry[:, 0].astype(np.int64))
@@ -231,9 +238,10 @@ def read_columns(
         if k.size > 1 and not bool(np.all(k[1:] > k[:-1])):
             o = np.argsort(k, kind="stable")
             k, ts = k[o], ts[o]
-            r = [r[i] for i in o.tolist()]
-        out[t] = _Topic(k, ts, r)
-    imu_keys = out["imu"].tick if "imu" in out else np.zeros(0, dtype=np.int64)
+            if r:
+                r = [r[i] for i in o.tolist()]
+        out[t] = _Topic(k, ts, r, k)
+    imu_keys = out["imu"].key if "imu" in out else np.zeros(0, dtype=np.int64)
     for t in topics:
-        out[t].tick = np.searchsorted(imu_keys, out[t].tick, side="right") - 1
+        out[t].tick = np.searchsorted(imu_keys, out[t].key, side="right") - 1
     return out

@@ -174,7 +174,7 @@ def logged_config(path: Path) -> RigConfig:
     return from_dict(data, source=f"{path} (logged configuration)")
 
 
-_TOPICS = ["imu", "state", "control", "probes", "esc", "events", "calibration"]
+_TOPICS = ["imu", "state", "control", "probes", "esc", "wind", "events", "calibration"]
 
 
 # --- reading the log --------------------------------------------------------------------------
@@ -221,12 +221,17 @@ class _EscRec(msgspec.Struct, gc=False):
     error_count: Any
 
 
+class _Mark(msgspec.Struct, gc=False):
+    """A message the re-run only places (the wind estimate: see :func:`_late_probes`)."""
+
+
 _DECODERS: dict[str, Callable[[Any], Any]] = {
     "imu": msgspec.json.Decoder(_ImuRec).decode,
     "state": msgspec.json.Decoder(_StateRec).decode,
     "control": msgspec.json.Decoder(_ControlRec).decode,
     "probes": msgspec.json.Decoder(_ProbeRec).decode,
     "esc": msgspec.json.Decoder(_EscRec).decode,
+    "wind": msgspec.json.Decoder(_Mark).decode,
     "events": msgspec.json.decode,
     "calibration": msgspec.json.decode,
 }
@@ -237,6 +242,7 @@ _LIST_DECODERS: dict[str, Callable[[Any], Any]] = {
     "control": msgspec.json.Decoder(list[_ControlRec]).decode,
     "probes": msgspec.json.Decoder(list[_ProbeRec]).decode,
     "esc": msgspec.json.Decoder(list[_EscRec]).decode,
+    "wind": msgspec.json.Decoder(list[_Mark]).decode,
     "events": msgspec.json.decode,
     "calibration": msgspec.json.decode,
 }
@@ -506,7 +512,9 @@ async def rerun(
     logged_cmd: list[tuple[float, ...]] = []
     # One tick's group in the log: imu, state, control, probes, esc, wind, events; then,
     # between ticks, calibration. A group is complete when the next imu message arrives.
+    # Probe samples after the group's wind estimate are no tick's (see _late_probes).
     sample: ImuSample | None = None
+    late = False
     mode: str | None = None
     q_d: tuple[float, ...] = ()
     g_probes: list[ProbeSample] = []
@@ -571,6 +579,7 @@ async def rerun(
                     )
                     mode = None
                     q_d = ()
+                    late = False
                     g_probes, g_esc, g_events, g_cal = [], [], [], []
                 elif topic == "control":
                     logged_cmd.append(d.thrust_cmd_N)
@@ -580,7 +589,9 @@ async def rerun(
                 elif topic == "state":
                     mode = d.mode
                     q_d = d.quaternion_d_xyzw
-                elif topic == "probes":
+                elif topic == "wind":
+                    late = True
+                elif topic == "probes" and not late:
                     g_probes.append(
                         ProbeSample(
                             t_ns,
@@ -747,7 +758,21 @@ def _read_columns(
     """:func:`rig.logcolumns.read_columns` with the re-run's decoders by default (and its
     payloads gathered by numba, which the compiled re-run loads)."""
     chosen = _COLUMN_DECODERS if decoders is None else decoders
-    return read_columns(path, topics, chosen, plan, compiled=True)
+    located = ("wind",) if "wind" in topics else ()
+    return read_columns(path, topics, chosen, plan, compiled=True, located=located)
+
+
+def _late_probes(probes: _Topic, wind: _Topic) -> Any:
+    """Which probe messages are no tick's: those after their tick's wind estimate. A tick logs
+    its samples before its estimate; the samples received after a real-time run's last tick
+    are logged at the end of the run (rig.runtime.Loop.flush_probes), after it. The live run
+    fused them after its last command, so no command the re-run compares used them."""
+    import numpy as np
+
+    if not len(wind.key):
+        return np.zeros(len(probes.key), dtype=np.bool_)
+    before = np.searchsorted(wind.key, probes.key) - 1  # the last wind message before each
+    return (before >= 0) & (wind.tick[np.maximum(before, 0)] == probes.tick)
 
 
 def _logged_commands(path: Path, plan: _Plan) -> Any:
@@ -932,7 +957,7 @@ def _compiled_run(
     from control.geometric import _is_level_hold
 
     n_probes = len(cfg.probe)
-    topics = tuple(t for t in _COLUMN_TOPICS if t != "control")
+    topics = (*(t for t in _COLUMN_TOPICS if t != "control"), "wind")
     if full:
         topics += ("esc",)
     try:
@@ -1006,7 +1031,9 @@ def _compiled_run(
     p_probe = np.array([r.probe for r in pr_all.recs], dtype=np.int64)
     p_seq = np.array([r.seq for r in pr_all.recs], dtype=np.int64)
     p_dp = np.array([r.differential_pressure_Pa for r in pr_all.recs], dtype=np.float64)
-    p_row = np.where(p_tick >= 0, row[np.maximum(p_tick, 0)], -1)
+    p_row = np.where(
+        (p_tick >= 0) & ~_late_probes(pr_all, cols["wind"]), row[np.maximum(p_tick, 0)], -1
+    )
     sel = new_per_tick(p_row, p_probe, p_seq, n_probes)
     pptr = np.concatenate(([0], np.cumsum(np.bincount(p_row[sel], minlength=m), dtype=np.int64)))
     pidx_a = p_probe[sel]

@@ -179,6 +179,82 @@ async def test_a_logged_gyro_bias(rough: Path, tmp_path: Path) -> None:
     _same_log(tmp_path / "ref.mcap", tmp_path / "new.mcap")
 
 
+def _with_probes_at_the_end(src: Path, dst: Path, *, before_the_last_wind: bool) -> None:
+    """A copy of ``src`` with a sample of each probe after the last tick's messages (as a
+    real-time run logs those it received after its last tick), or in the last tick, before
+    its wind estimate (as that tick would have logged them)."""
+    import json
+
+    from mcap.reader import make_reader
+
+    from rig.messages import MESSAGE_TYPES, ProbeMsg
+    from rig.recorder import TF_TOPIC, Recorder
+
+    classes = {cls.TOPIC: cls for cls in MESSAGE_TYPES}
+    with src.open("rb") as fi:
+        reader = make_reader(fi)
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        msgs = [(c.topic, m.data, m.log_time) for _s, c, m in reader.iter_messages()]
+    last_wind = max(i for i, (topic, _d, _t) in enumerate(msgs) if topic == "wind")
+    last_probe = {}
+    for topic, data, _t in msgs:
+        if topic == "probes":
+            d = json.loads(data)
+            last_probe[d["probe"]] = d
+    t_end = msgs[-1][2]
+    extra = []
+    for d in last_probe.values():  # a strong gust on every probe, with new sequence numbers
+        d = d | {"seq": d["seq"] + 1, "t_s": d["t_s"] + 1e-4, "differential_pressure_Pa": 40.0}
+        extra.append(("probes", json.dumps(d).encode(), t_end))
+    at = last_wind if before_the_last_wind else len(msgs)
+    rec = Recorder(dst, chunk_size=65536, metadata=meta)
+    for topic, data, t in [*msgs[:at], *extra, *msgs[at:]]:
+        if topic == TF_TOPIC:
+            rec.write_transform(data, t)
+        else:
+            rec.write_encoded(topic, classes[topic], data, t)
+    rec.close()
+    assert sum(topic == ProbeMsg.TOPIC for topic, _d, _t in extra) == len(last_probe) > 0
+
+
+async def test_probe_samples_after_the_last_tick_are_no_ticks(rough: Path, tmp_path: Path) -> None:
+    """The samples a real-time run logs after its last tick (rig.runtime.Loop.flush_probes)
+    were fused after its last command: both re-runs leave them out, and give the result and
+    the new log of the log without them. The same samples logged by the last tick are taken
+    (the re-runs log them again)."""
+    from rig.logio import iter_messages
+
+    def n_probes(path: Path) -> int:
+        return sum(1 for _ in iter_messages(path, ["probes"]))
+
+    late, inside = tmp_path / "late.mcap", tmp_path / "inside.mcap"
+    _with_probes_at_the_end(rough, late, before_the_last_wind=False)
+    _with_probes_at_the_end(rough, inside, before_the_last_wind=True)
+    base = await rerun(rough, tmp_path / "base.mcap")
+    n_base, added = n_probes(tmp_path / "base.mcap"), n_probes(late) - n_probes(rough)
+    assert added > 0
+    for path in (late, inside):
+        ref = await rerun(path, tmp_path / "ref.mcap", compiled=False)
+        got = await rerun(path, tmp_path / "new.mcap")
+        assert (ref.engine, got.engine) == ("python", "compiled")
+        assert (got.ticks, got.max_abs_thrust_diff_N) == (ref.ticks, ref.max_abs_thrust_diff_N)
+        _same_log(tmp_path / "ref.mcap", tmp_path / "new.mcap")
+        if path is late:
+            assert got.as_dict() | {"log": "", "config": "", "wall_s": 0, "realtime_factor": 0} == (
+                base.as_dict() | {"log": "", "config": "", "wall_s": 0, "realtime_factor": 0}
+            )
+            _same_log(tmp_path / "base.mcap", tmp_path / "new.mcap")
+            fast = await rerun(path, None)  # the kernel without a new log
+            assert fast.engine == "compiled"
+            assert (fast.identical, fast.max_abs_thrust_diff_N, fast.rms_thrust_diff_N) == (
+                base.identical,
+                base.max_abs_thrust_diff_N,
+                base.rms_thrust_diff_N,
+            )
+        else:
+            assert n_probes(tmp_path / "new.mcap") == n_base + added
+
+
 async def test_unwritable_log_is_a_clear_error(rough: Path, tmp_path: Path) -> None:
     target = tmp_path / "dir.mcap"
     target.mkdir()
