@@ -293,6 +293,7 @@ class LiveRunner:
             for fd in readers:
                 aloop.remove_reader(fd)
             loop.escs.stop()
+            loop.flush_probes()  # the samples received after the last tick
             loop.flush_events(loop.clock.now_ns())
             self._push_status(force=True)
             for sig in installed:

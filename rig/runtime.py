@@ -720,20 +720,7 @@ class Loop:
         put(StateMsg.TOPIC, state, t_ns)
         put(ControlMsg.TOPIC, control, t_ns)
         for p in new_probes:
-            name = self._probe_names[p.probe] if p.probe < len(self._probe_names) else str(p.probe)
-            values(
-                ProbeMsg.TOPIC,
-                ProbeMsg,
-                (
-                    self.t_s(p.t_ns),
-                    p.seq,
-                    p.probe,
-                    name,
-                    p.differential_pressure_Pa,
-                    p.temperature_K,
-                ),
-                p.t_ns,
-            )
+            values(ProbeMsg.TOPIC, ProbeMsg, self._probe_fields(p), p.t_ns)
         for e in new_esc:
             values(
                 EscMsg.TOPIC,
@@ -771,6 +758,27 @@ class Loop:
             put(LoopStatsMsg.TOPIC, self.stats.message(t_s, sink.dropped), t_ns)
         if seq % self.flush_every == 0:
             sink.flush()
+
+    def _probe_fields(self, p: ProbeSample) -> tuple[Any, ...]:
+        """A probe sample's :class:`ProbeMsg` fields, in order."""
+        name = self._probe_names[p.probe] if p.probe < len(self._probe_names) else str(p.probe)
+        return (self.t_s(p.t_ns), p.seq, p.probe, name, p.differential_pressure_Pa, p.temperature_K)
+
+    def flush_probes(self) -> None:
+        """End of a real-time run: log the probe samples that no tick will log, those fused
+        after the last tick's command and those received since (the runner calls it after
+        its last tick, the receivers stopped). In lockstep each tick logs its own samples
+        and there are none. Before any tick there is no time origin, and no sample was
+        taken (:meth:`fuse_received_probes` leaves them)."""
+        if self._t0_ns is None:
+            return
+        late = self._fused + self._note_probes(self.probes.received())
+        self._fused = []
+        sink = self.sink
+        if sink is None:
+            return
+        for p in late:
+            sink.put(ProbeMsg.TOPIC, ProbeMsg(*self._probe_fields(p)), p.t_ns)
 
     def _watch_probes(self, t_s: float) -> None:
         """One probe silent beyond the probe timeout is an event (the estimator goes on with

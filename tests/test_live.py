@@ -261,7 +261,8 @@ async def test_in_real_time_each_probe_sample_is_fused_once_outside_the_tick(
 ) -> None:
     """The tick between an IMU sample and its command only predicts the wind estimate (no
     sample is fused there); each sample is fused once, as it is received, and logged with the
-    next tick, whose wind message counts it."""
+    next tick, whose wind message counts it. The last tick's sample, which no tick follows, is
+    logged when the run ends."""
     loop, imu, order = _ordered(direct)
     loop.wind = _SpyEstimator(order)
     loop.sink = sink = _Sink()
@@ -274,7 +275,10 @@ async def test_in_real_time_each_probe_sample_is_fused_once_outside_the_tick(
     assert set(order[n:]) == {"command"}
     probes = [m for t, m in sink.got if t == ProbeMsg.TOPIC]
     winds = [m for t, m in sink.got if t == WindMsg.TOPIC]
-    assert [p.seq for p in probes] == list(range(1, ticks))  # each once, by the next tick
+    # Each once: by the next tick, and the last one at the end of the run, after everything
+    # the last tick logged.
+    assert [p.seq for p in probes] == list(range(1, ticks + 1))
+    assert sink.got.index((ProbeMsg.TOPIC, probes[-1])) > sink.got.index((WindMsg.TOPIC, winds[-1]))
     assert [w.n_used + w.n_rejected for w in winds] == [0] + [1] * (ticks - 1)
 
 
