@@ -230,7 +230,7 @@ def read_columns(
             held = 0
     if batch and not decode_batch():
         return None
-    out: dict[str, _Topic] = {}
+    ordered: dict[str, tuple[Any, Any, list[Any]]] = {}  # per topic: keys, times, records
     for t in topics:
         k = np.concatenate(keys[t]) if keys[t] else np.zeros(0, dtype=np.int64)
         ts = np.concatenate(stamps[t]) if stamps[t] else np.zeros(0, dtype=np.int64)
@@ -240,8 +240,9 @@ def read_columns(
             k, ts = k[o], ts[o]
             if r:
                 r = [r[i] for i in o.tolist()]
-        out[t] = _Topic(k, ts, r, k)
-    imu_keys = out["imu"].key if "imu" in out else np.zeros(0, dtype=np.int64)
-    for t in topics:
-        out[t].tick = np.searchsorted(imu_keys, out[t].key, side="right") - 1
-    return out
+        ordered[t] = (k, ts, r)
+    imu_keys = ordered["imu"][0] if "imu" in ordered else np.zeros(0, dtype=np.int64)
+    return {
+        t: _Topic(np.searchsorted(imu_keys, k, side="right") - 1, ts, r, k)
+        for t, (k, ts, r) in ordered.items()
+    }

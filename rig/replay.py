@@ -754,11 +754,11 @@ def _read_columns(
     topics: tuple[str, ...] = _COLUMN_TOPICS,
     plan: _Plan | None = None,
     decoders: dict[str, Callable[[Any], Any]] | None = None,
+    located: tuple[str, ...] = (),
 ) -> dict[str, _Topic] | None:
     """:func:`rig.logcolumns.read_columns` with the re-run's decoders by default (and its
     payloads gathered by numba, which the compiled re-run loads)."""
     chosen = _COLUMN_DECODERS if decoders is None else decoders
-    located = ("wind",) if "wind" in topics else ()
     return read_columns(path, topics, chosen, plan, compiled=True, located=located)
 
 
@@ -961,7 +961,9 @@ def _compiled_run(
     if full:
         topics += ("esc",)
     try:
-        cols = _read_columns(path, topics, plan, _LOG_DECODERS if full else None)
+        cols = _read_columns(
+            path, topics, plan, _LOG_DECODERS if full else None, located=("wind",)
+        )  # the wind estimates only placed, for _late_probes
     except msgspec.ValidationError:
         return None
     if cols is None or not cols["imu"].recs:
