@@ -68,6 +68,16 @@ class LoopConfig:
             "le": 99,
         },
     )
+    lock_memory: bool = field(
+        default=True,
+        metadata={
+            "unit": "-",
+            "doc": "with realtime_priority > 0, lock the real-time processes' pages in RAM "
+            "(mlockall) once loaded, so the loop never waits for the disk to read back a page "
+            "(needs root, CAP_IPC_LOCK or RLIMIT_MEMLOCK above about 600 MB); ignored when "
+            "realtime_priority = 0",
+        },
+    )
 
 
 @dataclass(frozen=True, slots=True)

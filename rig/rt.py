@@ -12,11 +12,19 @@ publishes goes back to ordinary scheduling when it starts (:func:`ordinary_sched
 
 The loop sleeps between frames, so it cannot hog a core; the kernel also keeps 5 % of every
 second for ordinary processes (``/proc/sys/kernel/sched_rt_runtime_us``).
+
+A real-time process also locks its pages in memory (``loop.lock_memory``, :func:`lock_memory`)
+once its libraries are loaded. Priority does not help a thread that touches a page the kernel
+dropped from the page cache: it waits for the disk (a major page fault). On this project's CI
+machine, whose page cache stays near 300 MB, a real-time dry run's loop took a handful of such
+faults a run after its start, and once found its IMU 106 ms stale while another program was
+starting (docs/architecture.md, session 14).
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import gc
 import os
 from collections.abc import Iterator
@@ -75,6 +83,49 @@ def ordinary_scheduling() -> None:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
+_MCL_CURRENT = 1
+
+
+def lock_memory(what: str) -> str:
+    """Lock every page the calling process has mapped now in RAM (``mlockall(MCL_CURRENT)``):
+    its code, its libraries and its heap are never read back from disk. Returns what was
+    locked ("320 MB locked in memory"); :class:`SchedulingError` (naming ``loop.lock_memory``
+    and ``what``) when it is refused, with nothing left locked.
+
+    Call it once the process has imported what it runs: pages mapped later (a library loaded
+    afterwards, a new heap arena) are not locked. ``MCL_FUTURE`` is left out on purpose: with
+    it, an allocation beyond ``RLIMIT_MEMLOCK`` fails (a MemoryError in the loop), while pages
+    allocated later are anonymous memory, which comes back from no disk on a machine without
+    swap."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.mlockall(_MCL_CURRENT) != 0:
+        code = ctypes.get_errno()
+        libc.munlockall()  # a refusal part-way may have locked some pages
+        raise SchedulingError(
+            f"loop.lock_memory: {what} could not lock its memory ({os.strerror(code)}; "
+            f"{_mapped_mb():.0f} MB mapped)",
+            hint="run as root, grant CAP_IPC_LOCK or raise RLIMIT_MEMLOCK (limits.conf memlock)"
+            " above the mapped size, or set loop.lock_memory = false",
+        )
+    return f"{_locked_mb():.0f} MB locked in memory"
+
+
+def _status_kb(field: str) -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return float(line.split()[1])
+    return float("nan")
+
+
+def _mapped_mb() -> float:
+    return _status_kb("VmSize") / 1024.0
+
+
+def _locked_mb() -> float:
+    return _status_kb("VmLck") / 1024.0
+
+
 def current_policy() -> tuple[str, int]:
     """The calling thread's policy name and priority, e.g. ``("SCHED_FIFO", 50)``."""
     policy = os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
@@ -112,6 +163,7 @@ __all__ = [
     "SchedulingError",
     "apply_realtime_priority",
     "current_policy",
+    "lock_memory",
     "ordinary_scheduling",
     "quiet_collector",
     "twin_priority",

@@ -45,7 +45,7 @@ from rig.faults import FaultInjector
 from rig.iosink import SinkError
 from rig.live import LiveResult, LiveRunner
 from rig.preflight import preflight
-from rig.rt import apply_realtime_priority, quiet_collector, twin_priority
+from rig.rt import apply_realtime_priority, lock_memory, quiet_collector, twin_priority
 from rig.runtime import Loop, build_devices
 from rig.supervisor import Mode
 from sim.truth import TruthSender, truth_pair
@@ -125,6 +125,8 @@ def twin_main(config: str | None, truth_fd: int | None = None) -> int:
     truth_out = TruthSender.from_fd(truth_fd) if truth_fd is not None else None
     world = _ReleasableStand(build_stand(cfg, g_world, wind), truth_out)
     twins = build_twins(cfg, world, MonotonicClock(), g_dev, slcan=True)
+    if cfg.loop.realtime_priority and cfg.loop.lock_memory:
+        print(f"rig twin: {lock_memory('the twin')}", file=sys.stderr, flush=True)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the rig process decides when we stop
@@ -310,27 +312,37 @@ class Session:
         self.sink = open_sink(
             cfg, log_path, "realtime" if dry_run else "run", block=False, bus=cfg.bus.enabled
         )
-        self.loop = Loop(
-            cfg,
-            self.imu,
-            self.probes,
-            self.escs,
-            clock=self.clock,
-            sink=self.sink,
-            wind=self.estimator,
-            feedforward=feedforward_for(cfg.plant),
-            preflight=self.preflight,
-            truth_wind_B=truth_wind_B,
-        )
-        self.supervisor = self.loop.supervisor
-        self.loop.set_time_origin(self.clock.now_ns())
-        self.supervisor.note(0.0, "scheduling", self.scheduling)
-        if not dry_run:
-            cal = load_calibration(calibration_path(cfg.source, cfg.calibration))
-            self.loop.gyro_bias = cal.gyro_bias_rad_s
-            offsets = offsets_for(cal, [p.name for p in cfg.probe])
-            if offsets is not None:
-                self.loop.set_probe_offsets(offsets, source="calibration file")
+        try:
+            self.loop = Loop(
+                cfg,
+                self.imu,
+                self.probes,
+                self.escs,
+                clock=self.clock,
+                sink=self.sink,
+                wind=self.estimator,
+                feedforward=feedforward_for(cfg.plant),
+                preflight=self.preflight,
+                truth_wind_B=truth_wind_B,
+            )
+            self.supervisor = self.loop.supervisor
+            if cfg.loop.realtime_priority and cfg.loop.lock_memory:
+                # Everything the loop runs is imported and built by now (the devices open later).
+                self.scheduling += "; " + lock_memory("the control loop")
+            self.loop.set_time_origin(self.clock.now_ns())
+            self.supervisor.note(0.0, "scheduling", self.scheduling)
+            if not dry_run:
+                cal = load_calibration(calibration_path(cfg.source, cfg.calibration))
+                self.loop.gyro_bias = cal.gyro_bias_rad_s
+                offsets = offsets_for(cal, [p.name for p in cfg.probe])
+                if offsets is not None:
+                    self.loop.set_probe_offsets(offsets, source="calibration file")
+        except BaseException:
+            # Nothing ran yet, but the I/O process is up (and the log begun): end it cleanly.
+            if self.sink is not None:
+                with contextlib.suppress(Exception):
+                    self.sink.close()
+            raise
 
     def preflight(self) -> Any:
         opts = self.cfg.devices.probes.options

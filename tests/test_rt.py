@@ -4,13 +4,17 @@ children; a refusal is one clear error naming the key."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
 from drivers.errors import ConfigError
-from rig.config import from_dict
+from drivers.registry import DeviceContext
+from rig.config import RigConfig, from_dict
 from rig.rt import SchedulingError, apply_realtime_priority, current_policy, twin_priority
 
 CHILD = r"""
@@ -86,3 +90,95 @@ def test_the_twin_runs_one_priority_below_the_loop() -> None:
     assert twin_priority(50) == 49 and twin_priority(2) == 1
     assert twin_priority(1) == 1  # nothing lower is real-time
     assert twin_priority(0) == 0  # an ordinary loop: an ordinary twin
+
+
+LOCK_CHILD = r"""
+import json, sys
+import numpy  # a library's pages, as in the loop's process
+from rig.rt import SchedulingError, lock_memory
+def locked_kb():
+    with open("/proc/self/status") as f:
+        return next(int(l.split()[1]) for l in f if l.startswith("VmLck:"))
+try:
+    said = lock_memory("the test")
+except SchedulingError as err:
+    print(json.dumps({"refused": str(err), "hint": err.hint, "locked_kb": locked_kb()}))
+    sys.exit(0)
+print(json.dumps({"said": said, "locked_kb": locked_kb()}))
+"""
+
+
+def _lock_child(*prefix: str) -> dict[str, object]:
+    out = subprocess.run(
+        [*prefix, sys.executable, "-c", LOCK_CHILD], capture_output=True, text=True, check=True
+    ).stdout
+    return dict(json.loads(out))
+
+
+def test_lock_memory_locks_what_the_process_has_mapped() -> None:
+    r = _lock_child()
+    if "refused" in r:  # an ordinary user's RLIMIT_MEMLOCK: the refusal must say what to do
+        assert "loop.lock_memory = false" in str(r["hint"])
+        pytest.skip(f"mlockall not permitted here: {r['refused']}")
+    locked = int(str(r["locked_kb"]))
+    assert locked > 10_000  # the interpreter and numpy, at least
+    assert r["said"] == f"{locked / 1024:.0f} MB locked in memory"
+
+
+def test_a_refused_memory_lock_names_the_key_and_leaves_nothing_locked() -> None:
+    import shutil
+
+    if shutil.which("prlimit") is None:
+        pytest.skip("no prlimit(1) to lower RLIMIT_MEMLOCK with")
+    prefix = ["prlimit", "--memlock=65536:65536"]
+    if os.geteuid() == 0:  # root's CAP_IPC_LOCK ignores the limit: drop it for the child
+        if shutil.which("setpriv") is None:
+            pytest.skip("no setpriv(1) to drop CAP_IPC_LOCK with")
+        prefix += ["setpriv", "--bounding-set=-ipc_lock"]
+    r = _lock_child(*prefix)
+    assert str(r["refused"]).startswith("loop.lock_memory: the test could not lock its memory")
+    assert "MB mapped" in str(r["refused"]) and "loop.lock_memory = false" in str(r["hint"])
+    assert r["locked_kb"] == 0
+
+
+def test_a_session_whose_memory_lock_is_refused_ends_its_recorder(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The lock comes after the I/O process started (everything is imported by then): a
+    refusal must still leave a complete log and no process behind."""
+    import multiprocessing
+
+    from mcap.reader import make_reader
+
+    from rig import session
+
+    cfg = from_dict(
+        {
+            "loop": {"realtime_priority": 50},
+            "bus": {"enabled": False},
+            "devices": {r: {"driver": "memory"} for r in ("imu", "probes", "escs")},
+        }
+    )
+
+    def refuse(what: str) -> str:
+        raise SchedulingError(f"loop.lock_memory: {what} could not lock its memory (test)")
+
+    import numpy as np
+
+    from rig.dryrun import build_stand
+    from rig.runtime import build_devices
+
+    def with_a_world(cfg: RigConfig, ctx: DeviceContext) -> object:
+        world = build_stand(cfg, np.random.default_rng(0))
+        return build_devices(cfg, replace(ctx, world=world, rng=np.random.default_rng(1)))
+
+    # Not this process's scheduling: only the lock is under test.
+    monkeypatch.setattr(session, "apply_realtime_priority", lambda p, what: f"{what}: FIFO {p}")
+    monkeypatch.setattr(session, "build_devices", with_a_world)
+    monkeypatch.setattr(session, "lock_memory", refuse)
+    log = tmp_path / "refused.mcap"
+    with pytest.raises(SchedulingError, match="the control loop could not lock its memory"):
+        session.Session(cfg, log, dry_run=True)
+    assert multiprocessing.active_children() == []
+    with log.open("rb") as f:  # a finished file: the recorder wrote its summary
+        assert make_reader(f).get_summary() is not None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -92,6 +93,14 @@ def test_realtime_dry_run_over_pty_and_slcan(tmp_path: Path) -> None:
     prio = load_config(str(cfg)).loop.realtime_priority
     if prio:  # the twin keeps the devices' time one priority below the loop
         assert f"rig twin: SCHED_FIFO priority {twin_priority(prio)}" in p.stderr, p.stderr
+        # Both real-time processes locked their pages (loop.lock_memory, on by default).
+        assert re.search(r"rig twin: \d+ MB locked in memory", p.stderr), p.stderr
+        first = events[0]
+        assert first["kind"] == "scheduling", first
+        assert re.fullmatch(
+            rf"the control loop: SCHED_FIFO priority {prio}; \d+ MB locked in memory",
+            first["reason"],
+        ), first
     states = [m.data for m in iter_messages(log, ["state"]) if m.data["mode"] == "ACTIVE"]
     imu = list(iter_messages(log, ["imu"]))
     assert len(imu) > 800  # frames from the VN-100 twin over the pty, at about 800 Hz
