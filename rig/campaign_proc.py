@@ -901,6 +901,16 @@ def bus_cases(cfg: RigConfig, workdir: Path, keys: tuple[str, ...]) -> list[Case
         os.kill(rig.pid, signal.SIGINT)
         code = rig.wait_polling()
     view = read_log(log, keep=("state", "control", "loop"))
+    first = min(
+        [vanish.get("t_kill") or math.inf, marks.get("bad0", math.inf)]
+        + [s.t_ns for s in flood if s.t_ns]
+    )
+    stop = _stopped_before(view, first)
+    if stop is not None:
+        # A stop before the first fault of the ACTIVE phase went out is none of the cases'
+        # doing: the warm-up's wrong-mode commands were rejected, and the rig then armed and
+        # held ACTIVE for 1.5 s (its mode was last checked just before the first fault).
+        raise StartFailed(f"the rig stopped before the first fault: {stop}")
     out: list[CaseResult] = []
     if "peer-vanishes" in keys:
         out.append(_vanish_result(vanish, view, status_before, status_after))
@@ -918,6 +928,18 @@ def bus_cases(cfg: RigConfig, workdir: Path, keys: tuple[str, ...]) -> list[Case
             for r in out
         ]
     return out
+
+
+def _stopped_before(view: LogView, t_ns: float) -> str | None:
+    """The reason of the rig's first stop (FAILSAFE or ESTOP) logged before ``t_ns``, if any."""
+    stops = [
+        m
+        for m in view.events
+        if m.log_time_ns < t_ns
+        and m.data["kind"] == "transition"
+        and m.data["mode"] in ("FAILSAFE", "ESTOP")
+    ]
+    return str(min(stops, key=lambda m: m.log_time_ns).data["reason"]) if stops else None
 
 
 def _peer_vanishes(client: RigClient, endpoint: str, rid: str, workdir: Path) -> dict[str, Any]:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import math
 import os
 import signal
 import time
@@ -317,3 +318,32 @@ def test_logged_messages_helpers() -> None:
           for t in (1, 2, 3)]  # fmt: skip
     view = campaign_proc.LogView(Path("x"), loop=ms)
     assert campaign_proc._loop_delta(view, 1, 3)["missed_imu"] == 2
+
+
+def test_a_stop_before_the_first_fault_is_found_for_the_run_to_be_tried_again() -> None:
+    """The shared bus run is tried again (StartFailed) when the rig stopped on its own before
+    the first fault of its ACTIVE phase; a stop from then on is the cases' to judge."""
+
+    def event(t: int, kind: str, mode: str, reason: str) -> LoggedMessage:
+        return LoggedMessage("events", t, 0, {"kind": kind, "mode": mode, "reason": reason})
+
+    view = campaign_proc.LogView(
+        Path("x"),
+        events=[
+            event(10, "rejected", "DISARMED", "arm: needs explicit confirmation"),
+            event(20, "transition", "ACTIVE", "active: controller drives the motors"),
+            event(30, "transition", "FAILSAFE", "failsafe: IMU silent or stale for 106.1 ms"),
+            event(40, "transition", "ESTOP", "estop: operator"),
+        ],
+    )
+    assert campaign_proc._stopped_before(view, 25) is None  # rejections and ACTIVE are no stop
+    assert campaign_proc._stopped_before(view, 30) is None  # the fault went out first
+    assert campaign_proc._stopped_before(view, 31) == "failsafe: IMU silent or stale for 106.1 ms"
+    assert (
+        campaign_proc._stopped_before(view, math.inf)
+        == "failsafe: IMU silent or stale for 106.1 ms"
+    )
+    view.events.reverse()  # not in time order: still the first stop
+    assert campaign_proc._stopped_before(view, 50) == "failsafe: IMU silent or stale for 106.1 ms"
+    view.events = view.events[:1]
+    assert campaign_proc._stopped_before(view, 50) == "estop: operator"
