@@ -905,12 +905,12 @@ def bus_cases(cfg: RigConfig, workdir: Path, keys: tuple[str, ...]) -> list[Case
         [vanish.get("t_kill") or math.inf, marks.get("bad0", math.inf)]
         + [s.t_ns for s in flood if s.t_ns]
     )
-    stop = _stopped_before(view, first)
+    stop = _first_stop(view, before_ns=first)
     if stop is not None:
         # A stop before the first fault of the ACTIVE phase went out is none of the cases'
         # doing: the warm-up's wrong-mode commands were rejected, and the rig then armed and
         # held ACTIVE for 1.5 s (its mode was last checked just before the first fault).
-        raise StartFailed(f"the rig stopped before the first fault: {stop}")
+        raise StartFailed(f"the rig stopped before the first fault: {stop.data['reason']}")
     out: list[CaseResult] = []
     if "peer-vanishes" in keys:
         out.append(_vanish_result(vanish, view, status_before, status_after))
@@ -927,19 +927,25 @@ def bus_cases(cfg: RigConfig, workdir: Path, keys: tuple[str, ...]) -> list[Case
             replace(r, passed=False, detail=r.detail + f"; rig exit {code}, log {view.error}")
             for r in out
         ]
+    end = _first_stop(view)
+    if end is not None:  # at or after the first fault (else StartFailed above)
+        # The cases share the run: each says when it stopped.
+        when = f"{(end.log_time_ns - first) * 1e-9:.1f} s after the first fault"
+        note = f"; the run stopped {when}: {end.data['reason']}"
+        out = [replace(r, detail=r.detail + note) for r in out]
     return out
 
 
-def _stopped_before(view: LogView, t_ns: float) -> str | None:
-    """The reason of the rig's first stop (FAILSAFE or ESTOP) logged before ``t_ns``, if any."""
+def _first_stop(view: LogView, before_ns: float = math.inf) -> LoggedMessage | None:
+    """The event of the rig's first stop (FAILSAFE or ESTOP) logged before ``before_ns``."""
     stops = [
         m
         for m in view.events
-        if m.log_time_ns < t_ns
+        if m.log_time_ns < before_ns
         and m.data["kind"] == "transition"
         and m.data["mode"] in ("FAILSAFE", "ESTOP")
     ]
-    return str(min(stops, key=lambda m: m.log_time_ns).data["reason"]) if stops else None
+    return min(stops, key=lambda m: m.log_time_ns) if stops else None
 
 
 def _peer_vanishes(client: RigClient, endpoint: str, rid: str, workdir: Path) -> dict[str, Any]:

@@ -304,8 +304,8 @@ def test_a_killed_recorder_and_a_full_disk_stop_a_realtime_run(tmp_path: Path) -
 def test_bus_faults_in_one_realtime_run(tmp_path: Path) -> None:
     results = {r.case: r for r in _run(tmp_path, "bus")}
     assert len(results) == 4, list(results)
-    for r in results.values():
-        assert r.passed, _explain(r)
+    failed = [r for r in results.values() if not r.passed]  # they share a run: show them all
+    assert not failed, "\n\n".join(_explain(r) for r in failed)
 
 
 def test_unknown_case_names_are_refused(tmp_path: Path) -> None:
@@ -336,14 +336,17 @@ def test_a_stop_before_the_first_fault_is_found_for_the_run_to_be_tried_again() 
             event(40, "transition", "ESTOP", "estop: operator"),
         ],
     )
-    assert campaign_proc._stopped_before(view, 25) is None  # rejections and ACTIVE are no stop
-    assert campaign_proc._stopped_before(view, 30) is None  # the fault went out first
-    assert campaign_proc._stopped_before(view, 31) == "failsafe: IMU silent or stale for 106.1 ms"
-    assert (
-        campaign_proc._stopped_before(view, math.inf)
-        == "failsafe: IMU silent or stale for 106.1 ms"
-    )
+
+    def stop(before: float) -> str | None:
+        m = campaign_proc._first_stop(view, before_ns=before)
+        return None if m is None else str(m.data["reason"])
+
+    failsafe = "failsafe: IMU silent or stale for 106.1 ms"
+    assert stop(25) is None  # rejections and ACTIVE are no stop
+    assert stop(30) is None  # the fault went out first
+    assert stop(31) == failsafe and stop(math.inf) == failsafe
+    assert campaign_proc._first_stop(view) is view.events[2]
     view.events.reverse()  # not in time order: still the first stop
-    assert campaign_proc._stopped_before(view, 50) == "failsafe: IMU silent or stale for 106.1 ms"
+    assert stop(50) == failsafe
     view.events = view.events[:1]
-    assert campaign_proc._stopped_before(view, 50) == "estop: operator"
+    assert stop(50) == "estop: operator"
