@@ -6,8 +6,7 @@ I/O process, so that the control process spends ~2 µs per message and neither a
 a Zenoh thread ever holds the control loop's GIL (the control process opens no Zenoh session).
 Messages cross a pipe as marshalled tuples, one batch per tick. When the pipe is full the sink
 either blocks (lockstep: nothing may be lost) or drops the batch's data and counts it (real
-time: the loop must not wait); the sink's own records (topic declarations, command replies,
-status) are never dropped.
+time: the loop must not wait); topic declarations are never dropped.
 
 With a bus, commands travel back on a second pipe: the I/O process serves
 ``rig/<rig_id>/cmd/*`` and forwards each admitted command; the loop collects them with
@@ -16,6 +15,10 @@ With a bus, commands travel back on a second pipe: the I/O process serves
 "rig did not answer" by the I/O process, and the loop no longer sees it (an ``estop`` is
 still delivered late: stopping late is better than not stopping). The status the I/O process
 serves on ``rig/<rig_id>/status`` is whatever the loop last gave :meth:`ProcessSink.set_status`.
+Replies and status go to the I/O process on a third pipe of their own, read by a thread there:
+they never wait behind telemetry the recorder has not caught up with. (On the main pipe they
+did: on a starved 2-core machine a second client's commands were answered "rig did not answer"
+after 1 s while the loop had acted on each within 15 ms of its arrival.)
 
 While it keeps up, the I/O process reads the pipe every 10 ms rather than at every tick (the
 wake-ups would cost more than the work); when behind, it reads continuously.
@@ -34,7 +37,8 @@ the rate limit, a glob key) are reported back to the loop, which logs each as a 
 event (at most :data:`REFUSAL_EVENTS_PER_S` a second; the rest are counted in the next one).
 
 Records on the main pipe: ``(-1, tid, topic, class)`` declares a topic, ``(tid, t_ns, values)``
-is a message, ``(-2, request_id, reply)`` a command reply, ``(-3, status_json)`` a status.
+is a message. Frames on the control pipe: ``(-2, request_id, reply)`` a command reply,
+``(-3, status_json)`` a status.
 Frames on the back pipe: ``(request_id, name, payload, authenticated, t_monotonic_ns)`` is a
 command; request id -1 is a report of the I/O process (``("ready", "")`` once the bus is open,
 ``("error", text)`` when it cannot open the bus or write the log), -2 a command the bus refused
@@ -193,6 +197,13 @@ class ProcessSink:
             with contextlib.suppress(OSError):
                 fcntl.fcntl(cmd_w.fileno(), _F_SETPIPE_SZ, PIPE_BYTES)
         os.set_blocking(cmd_r.fileno(), False)
+        # The control pipe: replies and status, read by their own thread in the I/O process.
+        rep_r: Any = None
+        self._rep_conn: Any = None
+        if self.bus is not None:
+            rep_r, self._rep_conn = ctx.Pipe(duplex=False)
+            os.set_blocking(self._rep_conn.fileno(), False)
+        self._rep_pending = bytearray()
         self.log_path = log_path
         self._proc = ctx.Process(
             target=_io_main,
@@ -207,12 +218,15 @@ class ProcessSink:
                 rig_id,
                 log_time_offset_ns,
                 tf_rate_hz,
+                rep_r,
             ),
             name="flowrig-io",
             daemon=True,
         )
         self._proc.start()
         r_conn.close()
+        if rep_r is not None:
+            rep_r.close()
         self._w_conn = w_conn
         self._w = w
         self._cmd_conn = cmd_r
@@ -279,6 +293,8 @@ class ProcessSink:
 
     def flush(self) -> None:
         """Send this tick's batch (a dead recorder's batches are dropped and counted)."""
+        if self._rep_pending:
+            self._drain_control()
         if not self._batch:
             return
         if self._dead:
@@ -287,7 +303,7 @@ class ProcessSink:
             return
         if self._pending and not self.block_when_full and len(self._pending) > PIPE_BYTES:
             # The I/O process is far behind: drop this batch's data rather than grow without
-            # bound, but keep its declarations, replies and status for the next batch.
+            # bound, but keep its declarations for the next batch.
             self._dropped += 1
             self._batch = [rec for rec in self._batch if rec[0] < 0]
             return
@@ -421,8 +437,7 @@ class ProcessSink:
         """Answer a command from :meth:`poll_commands` (an encoded ``CommandReply``)."""
         if self.bus is None:
             return
-        self._batch.append((REC_REPLY, request_id, bytes(reply)))
-        self.flush()
+        self._control((REC_REPLY, request_id, bytes(reply)))
 
     def set_status(self, status: dict[str, Any]) -> None:
         """Replace what ``rig/<rig_id>/status`` serves (JSON-able values; NaN becomes null).
@@ -430,8 +445,34 @@ class ProcessSink:
         Call it on every supervisor transition and about once a second."""
         if self.bus is None:
             return
-        self._batch.append((REC_STATUS, msgspec.json.encode(status)))
-        self.flush()
+        self._control((REC_STATUS, msgspec.json.encode(status)))
+
+    def _control(self, rec: tuple[Any, ...]) -> None:
+        """A reply or status for the control pipe, out now (or at the next flush if full)."""
+        if self._closed or self._dead:
+            return
+        blob = marshal.dumps(rec)
+        self._rep_pending += _LEN.pack(len(blob))
+        self._rep_pending += blob
+        self._drain_control()
+
+    def _drain_control(self) -> None:
+        conn = self._rep_conn
+        while self._rep_pending and conn is not None:
+            try:
+                n = os.write(conn.fileno(), self._rep_pending)
+            except BlockingIOError:
+                return  # 64 KiB of unread replies: the next flush tries again
+            except OSError:  # the I/O process is gone; the main pipe says so
+                self._rep_pending.clear()
+                return
+            del self._rep_pending[:n]
+
+    def _close_control(self) -> None:
+        if self._rep_conn is not None:
+            with contextlib.suppress(OSError):
+                self._rep_conn.close()
+            self._rep_conn = None
 
     def _await_bus(self) -> None:
         """Wait for the I/O process to report whether its Zenoh session is open."""
@@ -463,6 +504,7 @@ class ProcessSink:
         self._closed = True
         with contextlib.suppress(OSError):
             self._w_conn.close()
+        self._close_control()
         if self._cmd_conn is not None:
             with contextlib.suppress(OSError):
                 self._cmd_conn.close()
@@ -487,6 +529,7 @@ class ProcessSink:
         finally:
             self._closed = True
             self._w_conn.close()
+            self._close_control()
         self._proc.join(timeout_s)
         hint = (
             f"what was written reads; `rig log recover {self.log_path}` makes a finished copy"
@@ -655,6 +698,36 @@ class _Bridge:
             self.session.close()
 
 
+def _serve_control(fd: int, bridge: _Bridge) -> None:
+    """The I/O process's reader of the control pipe: each reply completes its command's
+    future (which sends it), each status replaces the served one; returns at EOF."""
+    os.set_blocking(fd, True)
+    buf = bytearray()
+    while True:
+        try:
+            chunk = os.read(fd, 65536)
+        except InterruptedError:
+            continue
+        except OSError:
+            return
+        if not chunk:
+            return
+        buf += chunk
+        pos = 0
+        while len(buf) - pos >= _LEN.size:
+            (n,) = _LEN.unpack_from(buf, pos)
+            end = pos + _LEN.size + n
+            if end > len(buf):
+                break
+            rec = marshal.loads(buf[pos + _LEN.size : end])
+            pos = end
+            if rec[0] == REC_REPLY:
+                bridge.complete(rec[1], rec[2])
+            elif rec[0] == REC_STATUS:
+                bridge.set_status(rec[1])
+        del buf[:pos]
+
+
 def _report_frame(kind: str, text: str) -> bytes:
     frame = marshal.dumps((REP_REPORT, kind, text.encode(), False, time.monotonic_ns()))
     return _LEN.pack(len(frame)) + frame
@@ -715,8 +788,10 @@ def _io_main(
     rig_id: str = "stand1",
     log_time_offset_ns: int = 0,
     tf_rate_hz: float = DEFAULT_TF_RATE_HZ,
+    rep_conn: Any = None,
 ) -> None:
-    """The I/O process: read batches until EOF, record and publish them, finish the log.
+    """The I/O process: read batches until EOF, record and publish them, finish the log
+    (replies and status from ``rep_conn``, the control pipe, in a thread of their own).
 
     ``log_time_offset_ns`` is added to every MCAP log time: live runs stamp samples on the
     monotonic clock and log epoch nanoseconds (the offset taken once at start, so log times
@@ -748,6 +823,14 @@ def _io_main(
             conn.close()
             sys.exit(3)
         _report(cmd_fd, "ready", "")
+    control: threading.Thread | None = None
+    if bridge is not None and rep_conn is not None:
+        # Before the log is opened: a disk that blocks must not keep commands unanswered.
+        control = threading.Thread(
+            target=_serve_control, args=(rep_conn.fileno(), bridge), name="flowrig-replies"
+        )
+        control.daemon = True
+        control.start()
     recorder: Recorder | None = None
     failed = False
 
@@ -816,10 +899,6 @@ def _io_main(
                         _, tid, topic, path = rec
                         cls = _resolve(path)
                         topics[tid] = (topic, cls, _wire_class(cls))
-                    elif kind == REC_REPLY and bridge is not None:
-                        bridge.complete(rec[1], rec[2])
-                    elif kind == REC_STATUS and bridge is not None:
-                        bridge.set_status(rec[1])
             del buf[:pos]
             if bridge is not None:
                 bridge.drain()
@@ -837,11 +916,15 @@ def _io_main(
                 except OSError as err:  # the disk filled up with the summary
                     write_failed(err)
         finally:
+            if control is not None:
+                control.join(1.0)  # the control process closes the control pipe with the main
             if bridge is not None:
                 bridge.close()
             conn.close()
             if cmd_conn is not None:
                 cmd_conn.close()
+            if rep_conn is not None:
+                rep_conn.close()
     if failed:
         sys.exit(1)
 

@@ -656,3 +656,50 @@ def test_the_io_process_encodes_exactly_like_rig_messages() -> None:
         msg = _sample(cls)
         values = operator.attrgetter(*(f.name for f in dataclasses.fields(cls)))(msg)
         assert encode(_wire_class(cls)(*values)) == encode(msg), cls.__name__
+
+
+def test_commands_are_answered_while_the_recorder_is_stuck(tmp_path: Path) -> None:
+    """Replies and status reach the bus however far behind the recorder is: here it is stuck
+    opening the log (a FIFO nobody reads: a disk that blocks), and nothing on the main pipe is
+    being read at all."""
+    cfg = local_cfg()
+    log = tmp_path / "stuck.mcap"
+    os.mkfifo(log)
+    sink = ProcessSink(
+        log, chunk_size=4096, metadata={}, attachments={}, block_when_full=False,
+        bus=cfg, rig_id=RIG,
+    )  # fmt: skip
+    stop = threading.Event()
+
+    def loop() -> None:  # the control loop: a tick's telemetry, then its commands
+        while not stop.is_set():
+            sink.put("imu", ImuMsg(0.0, 1, 0, (0.0, 0.0, 0.0, 1.0), (0.0,) * 3, (0.0,) * 3), 0)
+            for rid, name, payload, _auth in sink.poll_commands():
+                sink.reply(rid, reply_for(name, payload))
+            sink.flush()
+            time.sleep(0.00125)
+
+    drained: list[int] = []
+    th = threading.Thread(target=loop)
+    try:
+        with RigClient(cfg, RIG) as client:
+            published: list[str] = []
+            client.subscribe(["imu"], lambda topic, _data: published.append(topic))
+            th.start()
+            sink.set_status({"mode": "ARMED", "t_s": 1.5})
+            assert wait_for(lambda: (client.status() or {}).get("mode") == "ARMED")
+            for _ in range(3):
+                r = client.command("arm", {"confirm": True}, timeout_s=2.0)
+                assert r.accepted, r.reason
+            assert published == []  # the I/O process's main loop never ran
+    finally:
+        stop.set()
+        if th.is_alive():
+            th.join()
+        # Unstick the recorder (read what it writes) and let it finish.
+        reader = threading.Thread(target=lambda: drained.append(len(log.read_bytes())))
+        reader.start()
+        with contextlib.suppress(SinkError):
+            sink.close()
+        reader.join(10.0)
+    assert drained and drained[0] > 0
