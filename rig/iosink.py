@@ -165,6 +165,8 @@ class ProcessSink:
 
     ``bus`` (with ``rig_id``) makes the I/O process open the Zenoh session, publish every
     message it records and serve commands and status; :class:`SinkError` if it cannot.
+
+    One thread uses it (the loop's): its batch and pending bytes are not locked.
     """
 
     def __init__(

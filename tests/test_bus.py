@@ -685,8 +685,8 @@ def test_commands_are_answered_while_the_recorder_is_stuck(tmp_path: Path) -> No
         with RigClient(cfg, RIG) as client:
             published: list[str] = []
             client.subscribe(["imu"], lambda topic, _data: published.append(topic))
-            th.start()
             sink.set_status({"mode": "ARMED", "t_s": 1.5})
+            th.start()  # from here on only the loop's thread uses the sink, as in the rig
             assert wait_for(lambda: (client.status() or {}).get("mode") == "ARMED")
             for _ in range(3):
                 r = client.command("arm", {"confirm": True}, timeout_s=2.0)

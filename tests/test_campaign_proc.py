@@ -302,10 +302,19 @@ def test_a_killed_recorder_and_a_full_disk_stop_a_realtime_run(tmp_path: Path) -
 
 @pytest.mark.slow
 def test_bus_faults_in_one_realtime_run(tmp_path: Path) -> None:
-    results = {r.case: r for r in _run(tmp_path, "bus")}
-    assert len(results) == 4, list(results)
-    failed = [r for r in results.values() if not r.passed]  # they share a run: show them all
-    assert not failed, "\n\n".join(_explain(r) for r in failed)
+    stopped = "; the run stopped "  # what bus_cases adds to each result of a run that stopped
+    for attempt in (1, 2):
+        results = {r.case: r for r in _run(tmp_path / f"try{attempt}", "bus")}
+        assert len(results) == 4, list(results)
+        failed = [r for r in results.values() if not r.passed]  # they share a run: all of them
+        # One more run if the rig stopped itself after the first fault: here 6 of 108 real-time
+        # runs did, before or after their fault, all within half an hour (an IMU 100-110 ms
+        # stale, silent ESCs, the tilt limit: the machine starved the twin or the loop; in one
+        # the loop went on answering commands while the twin sent nothing for 107 ms). Twice
+        # is a failure, whatever the cause (docs/architecture.md, session 14).
+        if not failed or attempt == 2 or not all(stopped in r.detail for r in failed):
+            break
+    assert not failed, f"run {attempt}:\n" + "\n\n".join(_explain(r) for r in failed)
 
 
 def test_unknown_case_names_are_refused(tmp_path: Path) -> None:
