@@ -425,15 +425,7 @@ class ProcessSink:
             self._dead = True
 
     def _frames(self) -> list[tuple[int, str, bytes, bool, int]]:
-        buf, frames, pos = self._cmd_buf, [], 0
-        while len(buf) - pos >= _LEN.size:
-            (n,) = _LEN.unpack_from(buf, pos)
-            if len(buf) - pos - _LEN.size < n:
-                break
-            frames.append(marshal.loads(bytes(buf[pos + _LEN.size : pos + _LEN.size + n])))
-            pos += _LEN.size + n
-        del buf[:pos]
-        return frames
+        return _take_frames(self._cmd_buf)
 
     def reply(self, request_id: int, reply: bytes) -> None:
         """Answer a command from :meth:`poll_commands` (an encoded ``CommandReply``)."""
@@ -700,6 +692,22 @@ class _Bridge:
             self.session.close()
 
 
+def _take_frames(buf: bytearray) -> list[Any]:
+    """The complete frames (length-prefixed marshal) at the start of ``buf``, unmarshalled and
+    cut from it; an incomplete last frame stays for the next read."""
+    out: list[Any] = []
+    pos = 0
+    while len(buf) - pos >= _LEN.size:
+        (n,) = _LEN.unpack_from(buf, pos)
+        end = pos + _LEN.size + n
+        if end > len(buf):
+            break
+        out.append(marshal.loads(buf[pos + _LEN.size : end]))
+        pos = end
+    del buf[:pos]
+    return out
+
+
 def _serve_control(fd: int, bridge: _Bridge) -> None:
     """The I/O process's reader of the control pipe: each reply completes its command's
     future (which sends it), each status replaces the served one; returns at EOF."""
@@ -715,19 +723,11 @@ def _serve_control(fd: int, bridge: _Bridge) -> None:
         if not chunk:
             return
         buf += chunk
-        pos = 0
-        while len(buf) - pos >= _LEN.size:
-            (n,) = _LEN.unpack_from(buf, pos)
-            end = pos + _LEN.size + n
-            if end > len(buf):
-                break
-            rec = marshal.loads(buf[pos + _LEN.size : end])
-            pos = end
+        for rec in _take_frames(buf):
             if rec[0] == REC_REPLY:
                 bridge.complete(rec[1], rec[2])
             elif rec[0] == REC_STATUS:
                 bridge.set_status(rec[1])
-        del buf[:pos]
 
 
 def _report_frame(kind: str, text: str) -> bytes:
@@ -872,14 +872,7 @@ def _io_main(
             if not chunk:
                 break
             buf += chunk
-            pos = 0
-            while len(buf) - pos >= _LEN.size:
-                (n,) = _LEN.unpack_from(buf, pos)
-                end = pos + _LEN.size + n
-                if end > len(buf):
-                    break
-                records = marshal.loads(buf[pos + _LEN.size : end])
-                pos = end
+            for records in _take_frames(buf):
                 for rec in records:
                     kind = rec[0]
                     if kind >= 0:
@@ -901,7 +894,6 @@ def _io_main(
                         _, tid, topic, path = rec
                         cls = _resolve(path)
                         topics[tid] = (topic, cls, _wire_class(cls))
-            del buf[:pos]
             if bridge is not None:
                 bridge.drain()
             if len(chunk) < _COALESCE_BELOW_BYTES:
