@@ -17,8 +17,8 @@ still delivered late: stopping late is better than not stopping). The status the
 serves on ``rig/<rig_id>/status`` is whatever the loop last gave :meth:`ProcessSink.set_status`.
 Replies and status go to the I/O process on a third pipe of their own, read by a thread there:
 they never wait behind telemetry the recorder has not caught up with. (On the main pipe they
-did: on a starved 2-core machine a second client's commands were answered "rig did not answer"
-after 1 s while the loop had acted on each within 15 ms of its arrival.)
+did: on a starved 2-core machine a client's commands were answered "rig did not answer" after
+1 s while the loop had acted on each 1-32 ms after it was sent.)
 
 While it keeps up, the I/O process reads the pipe every 10 ms rather than at every tick (the
 wake-ups would cost more than the work); when behind, it reads continuously.

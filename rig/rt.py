@@ -16,9 +16,8 @@ second for ordinary processes (``/proc/sys/kernel/sched_rt_runtime_us``).
 A real-time process also locks its pages in memory (``loop.lock_memory``, :func:`lock_memory`)
 once its libraries are loaded. Priority does not help a thread that touches a page the kernel
 dropped from the page cache: it waits for the disk (a major page fault). On this project's CI
-machine, whose page cache stays near 300 MB, a real-time dry run's loop took a handful of such
-faults a run after its start, and once found its IMU 106 ms stale while another program was
-starting (docs/architecture.md, session 14).
+machine, whose page cache stays near 300 MB, a real-time dry run's control process took 7-26
+such faults while it started and a few later (docs/architecture.md, session 14).
 """
 
 from __future__ import annotations
