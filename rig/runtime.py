@@ -289,8 +289,8 @@ class Loop:
         self.truth_wind_B = truth_wind_B
         self.model = control_model(cfg.plant)
         self.params = cfg.controller
-        self.setpoint = setpoint_from(cfg.setpoint.axis_angle_deg)
-        self._q_d = quat_from_R(self.setpoint.R_d)
+        self._q_d: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
+        self.set_setpoint(setpoint_from(cfg.setpoint.axis_angle_deg))
         self.dt = 1.0 / cfg.loop.rate_hz
         self.cstate = ControllerState()
         self.summary = SummaryTracker()
@@ -390,8 +390,13 @@ class Loop:
             self._q_d = (q_xyzw[0], q_xyzw[1], q_xyzw[2], q_xyzw[3])
 
     def set_setpoint(self, sp: Setpoint) -> None:
-        self.setpoint = sp
-        self._q_d = quat_from_R(sp.R_d)
+        """Hold ``sp``, its attitude as the logged quaternion gives it: R_d rebuilt from
+        ``quat_from_R(sp.R_d)`` (within rounding of it), so that a re-run, which has only the
+        quaternion, holds the same matrix bit for bit (with ``sp.R_d`` itself a re-run of a
+        setpoint step differed from the log by an ulp of thrust)."""
+        q = quat_from_R(sp.R_d)
+        self.setpoint = Setpoint(R_from_quat(q), sp.omega_d, sp.domega_d)
+        self._q_d = q
 
     # --- the tick -------------------------------------------------------------------------
     async def tick(self) -> None:

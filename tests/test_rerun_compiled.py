@@ -138,12 +138,24 @@ COMMANDS = [
 ]
 
 
+async def test_a_scheduled_setpoint_step_reruns_bit_for_bit(rough: Path) -> None:
+    # The loop holds the attitude of the quaternion it logs (Loop.set_setpoint): a re-run,
+    # which has only the quaternion, gives the logged commands exactly after the step off level
+    # too (it differed by 4.4e-16 N from the step on, when the loop held the step's own R_d).
+    held = {tuple(m.data["quaternion_d_xyzw"]) for m in iter_messages(rough, ["state"])}
+    assert len(held) == 2
+    for compiled in (True, False):
+        r = await rerun(rough, None, compiled=compiled)
+        assert r.engine == ("compiled" if compiled else "python")
+        assert r.identical and r.max_abs_thrust_diff_N == 0.0 and r.ticks > 1000
+
+
 @pytest.fixture(scope="module")
 def commanded(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A lockstep log with commands accepted mid-run (gains, saturation mode, flow sensing,
     a nudge and a setpoint off level), each logged as an event and applied between ticks."""
-    # No scheduled setpoint here: a scheduled step is not a logged command, so a re-run
-    # rebuilds its R_d from the logged quaternion (rounding); commanded ones are exact.
+    # No scheduled setpoint here: the commands bring their own (the step of ROUGH is
+    # test_a_scheduled_setpoint_step_reruns_bit_for_bit's).
     spec = {k: v for k, v in ROUGH.items() if k != "setpoint"}
     sc = scenario_from_dict({**spec, "duration_s": 1.8}, RigConfig())
     log = tmp_path_factory.mktemp("commanded") / "commanded.mcap"
