@@ -1,0 +1,401 @@
+"""CDR payloads (ROS 2's encoding, little-endian) of flowrig's fixed-size messages.
+
+The JSON payloads of rig.messages cost the recorder and every reader of a log most of their
+time: a 10 s log at 800 Hz holds 16.5 MB of JSON numbers, which are printed when written and
+parsed when read. A CDR payload holds the same fields as IEEE doubles and 64-bit integers at
+fixed offsets, so a whole topic is encoded from, and decoded to, numpy columns in one pass,
+with NaN kept as NaN (JSON writes ``null``). MCAP names the pair (``cdr`` messages,
+``ros2msg`` schemas) as a well-known encoding: Foxglove, the ``mcap`` CLI and
+``mcap-ros2-support`` read these logs without flowrig. tests/test_cdr.py checks every layout
+here against mcap-ros2-support's own encoder and decoder.
+
+A layout covers a message class whose fields are floats, ints, bools, fixed-length tuples of
+them, and at most one string. ros2msg allows only lower-case field names, so a schema names
+each field by its JSON name lower-cased (``omega_B_rad_s`` is ``omega_b_rad_s``), with the JSON
+name in a comment. The schema lists the 8-byte fields first, then the bools, then the string,
+so that no field needs padding: the fixed part of every payload has one size and one numpy
+dtype, and only a string's bytes vary in length.
+
+Payload: the encapsulation header ``00 01 00 00`` (CDR, little-endian); the 8-byte fields; the
+bools (one byte each); with a string, padding to a multiple of 4 (counted from after the
+header), its length including the terminating NUL (uint32), its UTF-8 bytes and the NUL.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import struct
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any, get_args, get_origin, get_type_hints
+
+import numpy as np
+
+from rig.messages import (
+    ControlMsg,
+    EscMsg,
+    ImuMsg,
+    LoopStatsMsg,
+    ProbeMsg,
+    StateMsg,
+    WindMsg,
+)
+
+MESSAGE_ENCODING = "cdr"
+SCHEMA_ENCODING = "ros2msg"
+HEADER = b"\x00\x01\x00\x00"  # CDR_LE encapsulation
+_HEADER_U32 = int.from_bytes(HEADER, "little")
+_FIELD_NAME = re.compile(r"^(?!.*__)(?!.*_$)[a-z][a-z0-9_]*$")  # ros2msg's rule
+_U32 = struct.Struct("<I")
+
+
+class CdrError(ValueError):
+    """A payload that is not this layout's CDR (says which message and what is wrong)."""
+
+
+@dataclass(frozen=True)
+class _Field:
+    name: str  # the JSON (dataclass) name
+    kind: str  # "f8", "i8" or "b1"
+    count: int  # 0 for a scalar, else a fixed-length tuple's length
+
+
+@dataclass(frozen=True, eq=False)
+class Layout:
+    """How one message class is laid out in CDR (see the module docstring)."""
+
+    cls: type[Any]
+    schema_name: str
+    schema_text: str
+    fields: tuple[_Field, ...]  # the fixed part, in payload order
+    string: str | None  # the string field's name, last in the payload
+    dtype: np.dtype[Any]  # the fixed part, header included
+    prefix: int  # its size in bytes
+    tail_at: int  # where a string's length word starts (prefix padded to 4)
+    order: tuple[str, ...]  # the dataclass's field names, in its order
+    _pack: Callable[[Sequence[Any]], bytes]
+    _unpack: struct.Struct
+
+    def encode(self, values: Sequence[Any]) -> bytes:
+        """The payload of one message given its field values in the dataclass's order."""
+        return self._pack(values)
+
+    def encode_msg(self, msg: Any) -> bytes:
+        return self._pack([getattr(msg, n) for n in self.order])
+
+    def values(self, payload: bytes | memoryview) -> dict[str, Any]:
+        """One payload's fields by JSON name: floats, ints, bools, tuples and the string."""
+        n = len(payload)
+        if n < self.prefix:
+            raise CdrError(
+                f"{self.schema_name}: payload of {n} bytes, shorter than the {self.prefix} of"
+                " its fixed part"
+            )
+        if bytes(payload[:4]) != HEADER:
+            raise CdrError(
+                f"{self.schema_name}: encapsulation header {bytes(payload[:4]).hex()},"
+                f" expected {HEADER.hex()} (CDR little-endian)"
+            )
+        flat = self._unpack.unpack_from(payload, 4)
+        out: dict[str, Any] = {}
+        i = 0
+        for f in self.fields:
+            if f.count:
+                out[f.name] = flat[i : i + f.count]
+                i += f.count
+            else:
+                out[f.name] = flat[i]
+                i += 1
+        if self.string is not None:
+            out[self.string] = _string_at(self, payload, self.tail_at)
+        elif n != self.prefix:
+            raise CdrError(f"{self.schema_name}: {n - self.prefix} bytes after the last field")
+        return out
+
+    def decode(self, payload: bytes | memoryview) -> Any:
+        """The message (an instance of :attr:`cls`) of one payload."""
+        v = self.values(payload)
+        return self.cls(**{name: v[name] for name in self.order})
+
+    def json_like(self, payload: bytes | memoryview) -> dict[str, Any]:
+        """What the JSON payload of the same message decodes to (``msgspec.json.decode``):
+        lists for tuples, None for a non-finite float."""
+        return {name: _json_value(v) for name, v in self.values(payload).items()}
+
+    def encode_columns(self, columns: dict[str, Any], n: int) -> tuple[bytes, Any, Any]:
+        """``n`` payloads, from one column per field (an array of n values, or n rows of a
+        tuple's values; a string column may be a sequence of str): (one buffer of them all,
+        each one's start, each one's length)."""
+        rec = np.zeros(n, dtype=self.dtype)
+        rec["header"] = _HEADER_U32
+        for f in self.fields:
+            col = np.asarray(columns[f.name])
+            want = (n, f.count) if f.count else (n,)
+            if col.shape != want:
+                raise ValueError(f"{self.schema_name}.{f.name}: shape {col.shape}, expected {want}")
+            rec[f.name] = col
+        fixed = rec.view(np.uint8).reshape(n, self.prefix)
+        if self.string is None:
+            lengths = np.full(n, self.prefix, dtype=np.int64)
+            return fixed.tobytes(), np.arange(n, dtype=np.int64) * self.prefix, lengths
+        texts = columns[self.string]
+        values, codes = np.unique(np.asarray(texts, dtype=object).astype(str), return_inverse=True)
+        tails = [_tail(self, str(v)) for v in values.tolist()]
+        width = self.prefix + max(len(t) for t in tails)
+        rows = np.zeros((n, width), dtype=np.uint8)
+        rows[:, : self.prefix] = fixed
+        tail_len = np.array([len(t) for t in tails], dtype=np.int64)
+        tail_rows = np.zeros((len(tails), width - self.prefix), dtype=np.uint8)
+        for i, t in enumerate(tails):
+            tail_rows[i, : len(t)] = np.frombuffer(t, dtype=np.uint8)
+        rows[:, self.prefix :] = tail_rows[codes.reshape(-1)]
+        lengths = self.prefix + tail_len[codes.reshape(-1)]
+        keep = np.arange(width)[None, :] < lengths[:, None]
+        starts = np.cumsum(lengths) - lengths
+        return rows[keep].tobytes(), starts, lengths
+
+    def decode_columns(self, data: Any, starts: Any, ends: Any) -> dict[str, Any]:
+        """The payloads ``data[starts[i]:ends[i]]`` (``data`` a uint8 array) as columns by JSON
+        name: an array per field (n rows of a tuple's values), a list of str for the string."""
+        starts = np.asarray(starts, dtype=np.int64)
+        ends = np.asarray(ends, dtype=np.int64)
+        n = starts.size
+        size = ends - starts
+        if n == 0:
+            cols: dict[str, Any] = {
+                f.name: np.zeros((0, f.count) if f.count else 0) for f in self.fields
+            }
+            if self.string is not None:
+                cols[self.string] = []
+            return cols
+        short = np.flatnonzero(size < self.prefix)
+        if short.size:
+            i = int(short[0])
+            raise CdrError(
+                f"{self.schema_name}: message {i} has {int(size[i])} bytes, shorter than the"
+                f" {self.prefix} of its fixed part"
+            )
+        fixed = data[starts[:, None] + np.arange(self.prefix)].view(self.dtype).reshape(n)
+        bad = np.flatnonzero(fixed["header"] != _HEADER_U32)
+        if bad.size:
+            i = int(bad[0])
+            raise CdrError(
+                f"{self.schema_name}: message {i} has encapsulation header"
+                f" {int(fixed['header'][i]).to_bytes(4, 'little').hex()}, expected"
+                f" {HEADER.hex()} (CDR little-endian)"
+            )
+        out: dict[str, Any] = {f.name: fixed[f.name] for f in self.fields}
+        if self.string is None:
+            extra = np.flatnonzero(size != self.prefix)
+            if extra.size:
+                i = int(extra[0])
+                raise CdrError(
+                    f"{self.schema_name}: message {i} has {int(size[i]) - self.prefix} bytes"
+                    " after its last field"
+                )
+            return out
+        if bool((size < self.tail_at + 5).any()):
+            i = int(np.flatnonzero(size < self.tail_at + 5)[0])
+            raise CdrError(f"{self.schema_name}: message {i} ends before its string")
+        length = data[starts[:, None] + self.tail_at + np.arange(4)].view("<u4").reshape(n)
+        wrong = np.flatnonzero(self.tail_at + 4 + length.astype(np.int64) != size)
+        if wrong.size:
+            i = int(wrong[0])
+            raise CdrError(
+                f"{self.schema_name}: message {i}'s string of {int(length[i])} bytes does not end"
+                " the message"
+            )
+        width = int(length.max())
+        text_at = starts + self.tail_at + 4
+        cells = data[np.minimum(text_at[:, None] + np.arange(width), ends[:, None] - 1)]
+        cells[np.arange(width)[None, :] >= length[:, None]] = 0
+        uniq, codes = np.unique(cells, axis=0, return_inverse=True)
+        names = []
+        for i, row in enumerate(uniq):
+            k = int(np.flatnonzero(codes.reshape(-1) == i)[0])
+            names.append(_string_text(self, bytes(row[: int(length[k])]), k))
+        out[self.string] = [names[c] for c in codes.reshape(-1).tolist()]
+        return out
+
+
+def _json_value(v: Any) -> Any:
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, tuple):
+        return [_json_value(x) for x in v]
+    return v
+
+
+def _tail(layout: Layout, text: str) -> bytes:
+    raw = text.encode()
+    if b"\x00" in raw:
+        raise ValueError(f"{layout.schema_name}.{layout.string}: a NUL in {text!r}")
+    pad = layout.tail_at - layout.prefix
+    return b"\x00" * pad + _U32.pack(len(raw) + 1) + raw + b"\x00"
+
+
+def _string_text(layout: Layout, raw: bytes, i: int) -> str:
+    if not raw or raw[-1] != 0 or 0 in raw[:-1]:
+        raise CdrError(f"{layout.schema_name}: message {i}'s string is not NUL-terminated text")
+    try:
+        return raw[:-1].decode()
+    except UnicodeDecodeError as err:
+        raise CdrError(f"{layout.schema_name}: message {i}'s string is not UTF-8: {err}") from err
+
+
+def _string_at(layout: Layout, payload: bytes | memoryview, at: int) -> str:
+    n = len(payload)
+    if n < at + 5:
+        raise CdrError(f"{layout.schema_name}: the payload ends before its string")
+    (length,) = _U32.unpack_from(payload, at)
+    if at + 4 + length != n:
+        raise CdrError(
+            f"{layout.schema_name}: a string of {length} bytes does not end the payload"
+            f" ({n - at - 4} bytes left)"
+        )
+    return _string_text(layout, bytes(payload[at + 4 : n]), 0)
+
+
+_KINDS = {float: ("f8", "float64", "d"), int: ("i8", "int64", "q"), bool: ("b1", "bool", "?")}
+_NP = {"f8": "<f8", "i8": "<i8", "b1": "?"}
+_STRUCT = {k: code for k, _ros, code in _KINDS.values()}
+
+
+def _field_of(name: str, tp: Any, owner: str) -> _Field | None:
+    """The fixed field of a type hint, None for ``str``."""
+    if tp is str:
+        return None
+    if tp in _KINDS:
+        return _Field(name, _KINDS[tp][0], 0)
+    if get_origin(tp) is tuple:
+        args = get_args(tp)
+        if args and Ellipsis not in args and all(a is args[0] for a in args) and args[0] in _KINDS:
+            return _Field(name, _KINDS[args[0]][0], len(args))
+    raise TypeError(f"{owner}.{name}: {tp!r} has no fixed CDR layout")
+
+
+def layout(cls: type[Any], package: str = "flowrig") -> Layout:
+    """The CDR layout of a message class (see the module docstring); TypeError if its fields
+    have none."""
+    hints = get_type_hints(cls)
+    order = tuple(f.name for f in dataclasses.fields(cls))
+    fixed: list[_Field] = []
+    string: str | None = None
+    for name in order:
+        f = _field_of(name, hints[name], cls.__name__)
+        if f is None:
+            if string is not None:
+                raise TypeError(f"{cls.__name__}: more than one string ({string}, {name})")
+            string = name
+        else:
+            fixed.append(f)
+    by_size = [f for f in fixed if f.kind != "b1"] + [f for f in fixed if f.kind == "b1"]
+    names = [*(f.name for f in by_size), *([string] if string else [])]
+    lowered = [n.lower() for n in names]
+    if len(set(lowered)) != len(lowered):
+        raise TypeError(f"{cls.__name__}: field names that differ only in case")
+    for n in lowered:
+        if not _FIELD_NAME.match(n):
+            raise TypeError(f"{cls.__name__}.{n}: not a ros2msg field name")
+    lines = [f"# flowrig {cls.__name__} (rig.messages); JSON field names in comments"]
+    kind_name = {k: ros for k, ros, _c in _KINDS.values()}
+    for f in by_size:
+        ros = kind_name[f.kind] + (f"[{f.count}]" if f.count else "")
+        lines.append(f"{ros} {f.name.lower()}  # {f.name}")
+    if string is not None:
+        lines.append(f"string {string.lower()}  # {string}")
+    dtype = np.dtype(
+        [("header", "<u4")]
+        + [(f.name, _NP[f.kind], (f.count,) if f.count else ()) for f in by_size]
+    )
+    prefix = dtype.itemsize
+    tail_at = 4 + -(-(prefix - 4) // 4) * 4
+    codes = "".join((str(f.count) if f.count else "") + _STRUCT[f.kind] for f in by_size)
+    fixed_struct = struct.Struct("<" + codes)
+    pack = _packer(cls.__name__, order, by_size, string, fixed_struct, prefix, tail_at)
+    return Layout(
+        cls=cls,
+        schema_name=f"{package}/msg/{cls.__name__}",
+        schema_text="\n".join(lines) + "\n",
+        fields=tuple(by_size),
+        string=string,
+        dtype=dtype,
+        prefix=prefix,
+        tail_at=tail_at,
+        order=order,
+        _pack=pack,
+        _unpack=fixed_struct,
+    )
+
+
+def _packer(
+    owner: str,
+    order: tuple[str, ...],
+    fields: list[_Field],
+    string: str | None,
+    fixed: struct.Struct,
+    prefix: int,
+    tail_at: int,
+) -> Callable[[Sequence[Any]], bytes]:
+    """A function of the values in dataclass order, built once: one ``struct.pack`` call with
+    the tuples spread in place (about a microsecond), and the string's tail."""
+    at = {name: i for i, name in enumerate(order)}
+    args = ", ".join(f"*v[{at[f.name]}]" if f.count else f"v[{at[f.name]}]" for f in fields)
+    env: dict[str, Any] = {"pack": fixed.pack, "H": HEADER, "u32": _U32.pack}
+    if string is None:
+        src = f"def p(v):\n    return H + pack({args})\n"
+    else:
+        pad = b"\x00" * (tail_at - prefix)
+        env["PAD"] = pad
+        env["err"] = ValueError(f"{owner}.{string}: a NUL in the text")
+        src = (
+            "def p(v):\n"
+            f"    s = v[{at[string]}].encode()\n"
+            "    if b'\\x00' in s:\n"
+            "        raise err\n"
+            f"    return H + pack({args}) + PAD + u32(len(s) + 1) + s + b'\\x00'\n"
+        )
+    exec(src, env)  # our own source, from the dataclass's fields
+    fn: Callable[[Sequence[Any]], bytes] = env["p"]
+    return fn
+
+
+# The message classes whose log channels may be CDR: the high-rate ones, whose fields have a
+# fixed layout. Events, calibrations and raw bytes stay JSON.
+CDR_CLASSES: tuple[type[Any], ...] = (
+    ImuMsg,
+    StateMsg,
+    ControlMsg,
+    WindMsg,
+    ProbeMsg,
+    EscMsg,
+    LoopStatsMsg,
+)
+LAYOUTS: dict[type[Any], Layout] = {c: layout(c) for c in CDR_CLASSES}
+BY_SCHEMA: dict[str, Layout] = {lay.schema_name: lay for lay in LAYOUTS.values()}
+
+
+def layout_of(cls: type[Any]) -> Layout | None:
+    return LAYOUTS.get(cls)
+
+
+def encode_many(cls: type[Any], rows: Iterable[Sequence[Any]]) -> list[bytes]:
+    """The payloads of messages given as rows of field values in the dataclass's order."""
+    return list(map(LAYOUTS[cls].encode, rows))
+
+
+__all__ = [
+    "BY_SCHEMA",
+    "CDR_CLASSES",
+    "HEADER",
+    "LAYOUTS",
+    "MESSAGE_ENCODING",
+    "SCHEMA_ENCODING",
+    "CdrError",
+    "Layout",
+    "encode_many",
+    "layout",
+    "layout_of",
+]
