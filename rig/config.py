@@ -227,6 +227,16 @@ class LogConfig:
             "ge": 1024,
         },
     )
+    encoding: str = field(
+        default="json",
+        metadata={
+            "unit": "",
+            "doc": "payloads of the high-rate topics (imu, state, control, wind, probes, esc,"
+            " loop): json, or cdr (ROS 2's binary encoding, ros2msg schemas: a third of the"
+            " size, read and written in a fraction of the time; Foxglove reads both)",
+            "choices": ("json", "cdr"),
+        },
+    )
     tf_rate_hz: float = field(
         default=DEFAULT_TF_RATE_HZ,
         metadata={

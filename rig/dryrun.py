@@ -183,6 +183,7 @@ def open_sink(
                 metadata=log_metadata(cfg, mode),
                 attachments=_attachments(cfg),
                 tf_rate_hz=cfg.log.tf_rate_hz,
+                encoding=cfg.log.encoding,
             )
         )
     return ProcessSink(
@@ -194,6 +195,7 @@ def open_sink(
         bus=cfg.bus if bus else None,
         rig_id=cfg.rig.id,
         tf_rate_hz=cfg.log.tf_rate_hz,
+        encoding=cfg.log.encoding,
         # Live runs log epoch nanoseconds; lockstep runs log simulated time from 0.
         log_time_offset_ns=0
         if mode in ("lockstep", "rerun")

@@ -181,6 +181,7 @@ class ProcessSink:
         rig_id: str = "stand1",
         log_time_offset_ns: int = 0,
         tf_rate_hz: float = DEFAULT_TF_RATE_HZ,
+        encoding: str = "json",
     ) -> None:
         self.block_when_full = block_when_full
         self.bus = bus if bus is not None and bus.enabled else None
@@ -221,6 +222,7 @@ class ProcessSink:
                 log_time_offset_ns,
                 tf_rate_hz,
                 rep_r,
+                encoding,
             ),
             name="flowrig-io",
             daemon=True,
@@ -791,6 +793,7 @@ def _io_main(
     log_time_offset_ns: int = 0,
     tf_rate_hz: float = DEFAULT_TF_RATE_HZ,
     rep_conn: Any = None,
+    encoding: str = "json",
 ) -> None:
     """The I/O process: read batches until EOF, record and publish them, finish the log
     (replies and status from ``rep_conn``, the control pipe, in a thread of their own).
@@ -836,7 +839,7 @@ def _io_main(
     recorder: Recorder | None = None
     failed = False
 
-    def write_failed(err: OSError) -> None:
+    def write_failed(err: OSError | str) -> None:
         # Stop recording (the file keeps what reached it), go on publishing and serving, and
         # tell the control process, which stops the motors.
         nonlocal recorder, failed
@@ -844,7 +847,7 @@ def _io_main(
         if recorder is not None:
             recorder.abort()
         recorder = None
-        text = _write_error(str(log_path), err)
+        text = err if isinstance(err, str) else _write_error(str(log_path), err)
         if bridge is not None:
             bridge.send(_report_frame("error", text))
         else:
@@ -858,10 +861,12 @@ def _io_main(
                 metadata=metadata,
                 attachments=attachments,
                 tf_rate_hz=tf_rate_hz,
+                encoding=encoding,
             )
         except OSError as err:
             write_failed(err)
-    topics: dict[int, tuple[str, type[Any], type[Any]]] = {}
+    # per topic id: topic, class, wire struct, and the CDR encoder of its values (None: JSON)
+    topics: dict[int, tuple[str, type[Any], type[Any], Callable[[Any], bytes] | None]] = {}
     buf = bytearray()
     try:
         while True:
@@ -877,15 +882,25 @@ def _io_main(
                     kind = rec[0]
                     if kind >= 0:
                         tid, t_ns, values = rec
-                        topic, cls, wire = topics[tid]
+                        topic, cls, wire, binary = topics[tid]
                         msg = wire(*values)
-                        data = encode(msg)
+                        # JSON for the bus, and for the log unless it takes this topic as CDR
+                        data = encode(msg) if binary is None or bridge is not None else b""
                         if recorder is not None:
                             lt = t_ns + log_time_offset_ns
                             try:
-                                recorder.write_encoded(topic, cls, data, lt)
-                                if cls is StateMsg and recorder.transform_due(lt):
-                                    recorder.write_transform(frame_transform_json(msg, lt), lt)
+                                logged = data if binary is None else binary(values)
+                            except (struct.error, TypeError, ValueError) as err:
+                                write_failed(
+                                    f"log write failed: {log_path}: a {topic} message has no"
+                                    f" CDR encoding ({err}); the log ends there"
+                                )
+                                logged = None
+                            try:
+                                if logged is not None and recorder is not None:
+                                    recorder.write_encoded(topic, cls, logged, lt)
+                                    if cls is StateMsg and recorder.transform_due(lt):
+                                        recorder.write_transform(frame_transform_json(msg, lt), lt)
                             except OSError as err:
                                 write_failed(err)
                         if bridge is not None:
@@ -893,7 +908,13 @@ def _io_main(
                     elif kind == REC_DECLARE:
                         _, tid, topic, path = rec
                         cls = _resolve(path)
-                        topics[tid] = (topic, cls, _wire_class(cls))
+                        lay = recorder.layout(cls) if recorder is not None else None
+                        topics[tid] = (
+                            topic,
+                            cls,
+                            _wire_class(cls),
+                            None if lay is None else lay.encode,
+                        )
             if bridge is not None:
                 bridge.drain()
             if len(chunk) < _COALESCE_BELOW_BYTES:

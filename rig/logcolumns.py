@@ -46,7 +46,7 @@ def _plan(
     the entries) and whether they can be trusted: the chunk has some and a record other than
     a message index follows them (the writer finished that chunk's indexes). None when the log
     has what this reader leaves to iter_messages (no magic, messages outside chunks, an index
-    naming a channel not declared at the top level)."""
+    naming a channel not declared at the top level, a channel whose payloads are not JSON)."""
     if not path.is_file():
         raise LogError(f"{path}: no such log file")
     buf = path.read_bytes()
@@ -76,7 +76,10 @@ def _plan(
             current = (a, b, [])
         elif op == _OP_CHANNEL:
             (cid,) = _U16.unpack_from(buf, a)
-            channels[cid] = _string(buf, a + 4)[0]
+            topic, at = _string(buf, a + 4)
+            if _string(buf, at)[0] != "json":
+                return None  # CDR (log.encoding): read message by message, as JSON values
+            channels[cid] = topic
         elif op == _OP_MESSAGE:
             return None
         elif op in (_OP_DATA_END, _OP_FOOTER):

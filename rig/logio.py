@@ -9,6 +9,10 @@ data section itself (the MCAP spec's Chunk, Channel and Message records; zstd, l
 compression), skips unwanted channels before decoding anything, decodes payloads with msgspec,
 and stops cleanly at a truncated record. The mcap reader stays the reference (tests compare
 the two) and the fallback for anything this parser does not handle.
+
+Payloads are JSON, or CDR on the channels a ``log.encoding = "cdr"`` run wrote (rig.cdr): a
+CDR payload is decoded to what the JSON payload of the same message decodes to (lists for
+tuples, None for a non-finite float), so that every reader takes both kinds of log.
 """
 
 from __future__ import annotations
@@ -41,7 +45,8 @@ class LoggedMessage:
 
 
 def iter_messages(path: str | Path, topics: list[str] | None = None) -> Iterator[LoggedMessage]:
-    """Every message of the log (of ``topics``, if given) in file order, decoded from JSON."""
+    """Every message of the log (of ``topics``, if given) in file order, decoded from JSON (or
+    CDR, as if from JSON)."""
     p = Path(path)
     if not p.is_file():
         raise LogError(f"{p}: no such log file")
@@ -64,6 +69,7 @@ class _Unsupported(Exception):
 
 
 _MAGIC = b"\x89MCAP0\r\n"
+_OP_SCHEMA = 0x03
 _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END, _OP_FOOTER = 0x04, 0x05, 0x06, 0x0F, 0x02
 _REC = struct.Struct("<BQ")
 _MSG = struct.Struct("<HIQQ")
@@ -89,6 +95,58 @@ def _records(buf: bytes | memoryview, start: int, end: int) -> Iterator[tuple[in
         off = body + n
 
 
+def payload_decoder(
+    topic: str, message_encoding: str, schema: tuple[str, str, bytes] | None
+) -> Any:
+    """The function that decodes a channel's payloads to a JSON value; LogError naming the
+    channel for an encoding flowrig did not write. ``schema``: (name, encoding, data)."""
+    if message_encoding == "json":
+        return msgspec.json.decode
+    if message_encoding == "cdr":
+        from rig.cdr import BY_SCHEMA, SCHEMA_ENCODING, CdrError
+
+        lay = BY_SCHEMA.get(schema[0]) if schema is not None else None
+        if (
+            lay is None
+            or schema is None
+            or schema[1] != SCHEMA_ENCODING
+            or schema[2] != lay.schema_text.encode()
+        ):
+            name = "no schema" if schema is None else f"schema {schema[0]!r} ({schema[1]})"
+            raise LogError(
+                f"channel {topic!r}: CDR with {name}, not a layout this flowrig writes"
+                " (rig.cdr); read it with a ROS 2 decoder (mcap-ros2-support)"
+            )
+
+        def decode(payload: Any) -> Any:
+            try:
+                return lay.json_like(payload)
+            except CdrError as err:
+                raise LogError(f"channel {topic!r}: {err}") from err
+
+        return decode
+    raise LogError(
+        f"channel {topic!r}: message encoding {message_encoding!r} (flowrig writes json or cdr)"
+    )
+
+
+def _channel_record(view: bytes | memoryview, a: int) -> tuple[int, int, str, str]:
+    """(id, schema id, topic, message encoding) of a Channel record's content at ``a``."""
+    cid, sid = struct.unpack_from("<HH", view, a)
+    topic, off = _string(view, a + 4)
+    encoding, _ = _string(view, off)
+    return cid, sid, topic, encoding
+
+
+def _schema_record(view: bytes | memoryview, a: int) -> tuple[int, tuple[str, str, bytes]]:
+    """(id, (name, encoding, data)) of a Schema record's content at ``a``."""
+    (sid,) = struct.unpack_from("<H", view, a)
+    name, off = _string(view, a + 2)
+    encoding, off = _string(view, off)
+    (n,) = struct.unpack_from("<I", view, off)
+    return sid, (name, encoding, bytes(view[off + 4 : off + 4 + n]))
+
+
 def _decompress(kind: str, data: bytes, size: int) -> bytes:
     if kind == "":
         return data
@@ -109,19 +167,25 @@ def _fast_iter(p: Path, topics: list[str] | None) -> Iterator[LoggedMessage]:
     if not buf.startswith(_MAGIC):
         raise LogError(f"{p}: not an MCAP file")
     want = None if topics is None else set(topics)
-    channels: dict[int, str | None] = {}  # id -> topic (None: not wanted)
-    decode = msgspec.json.decode
+    # id -> (topic, its payloads' decoder); None: not wanted
+    channels: dict[int, tuple[str, Any] | None] = {}
+    schemas: dict[int, tuple[str, str, bytes]] = {}
 
     def handle(view: bytes | memoryview, op: int, a: int, b: int) -> Iterator[LoggedMessage]:
         if op == _OP_CHANNEL:
-            (cid,) = struct.unpack_from("<H", view, a)
-            name, _ = _string(view, a + 4)
-            channels[cid] = name if want is None or name in want else None
+            cid, sid, name, encoding = _channel_record(view, a)
+            wanted = want is None or name in want
+            channels[cid] = (
+                (name, payload_decoder(name, encoding, schemas.get(sid))) if wanted else None
+            )
+        elif op == _OP_SCHEMA:
+            sid, schema = _schema_record(view, a)
+            schemas[sid] = schema
         elif op == _OP_MESSAGE:
             cid, seq, log_time, _pub = _MSG.unpack_from(view, a)
-            topic = channels.get(cid)
-            if topic is not None:
-                yield LoggedMessage(topic, log_time, seq, decode(view[a + _MSG.size : b]))
+            ch = channels.get(cid)
+            if ch is not None:
+                yield LoggedMessage(ch[0], log_time, seq, ch[1](view[a + _MSG.size : b]))
 
     for op, a, b in _records(buf, len(_MAGIC), len(buf)):
         if op == _OP_CHUNK:
@@ -155,12 +219,24 @@ def _iter(p: Path, topics: list[str] | None, *, seeking: bool) -> Iterator[Logge
         it = reader.iter_messages(topics=topics, log_time_order=False)
         if not seeking:
             it = _until_truncation(it)
-        for _schema, channel, message in it:
+        decoders: dict[int, Any] = {}
+        for schema, channel, message in it:
+            dec = decoders.get(channel.id)
+            if dec is None:
+                if channel.message_encoding == "json":
+                    dec = json.loads
+                else:
+                    dec = payload_decoder(
+                        channel.topic,
+                        channel.message_encoding,
+                        None if schema is None else (schema.name, schema.encoding, schema.data),
+                    )
+                decoders[channel.id] = dec
             yield LoggedMessage(
                 topic=channel.topic,
                 log_time_ns=message.log_time,
                 sequence=message.sequence,
-                data=json.loads(message.data),
+                data=dec(message.data),
             )
 
 

@@ -1,4 +1,6 @@
-"""MCAP recorder: every message on its own channel, JSON-encoded with a JSON Schema.
+"""MCAP recorder: every message on its own channel, JSON-encoded with a JSON Schema, or (with
+``encoding="cdr"``, ``log.encoding``) the high-rate topics CDR-encoded with ros2msg schemas
+(rig.cdr).
 
 The resolved configuration, versions and plant parameters go into the file's metadata and
 ``rig.toml`` (when there is one) as an attachment. Chunks are zstd-compressed and kept small so
@@ -52,7 +54,7 @@ from mcap.records import (
     SummaryOffset,
 )
 
-from rig import messages
+from rig import cdr, messages
 from rig.messages import DEFAULT_TF_RATE_HZ, StateMsg
 
 # zstd level 1, not the library's default 3: on flowrig's 64 KiB chunks of JSON it compresses
@@ -744,8 +746,12 @@ class Recorder:
         metadata: dict[str, dict[str, str]] | None = None,
         attachments: dict[str, bytes] | None = None,
         tf_rate_hz: float = DEFAULT_TF_RATE_HZ,
+        encoding: str = "json",
     ) -> None:
+        if encoding not in ("json", "cdr"):
+            raise ValueError(f"log encoding {encoding!r}: expected json or cdr")
         self.path = path
+        self.encoding = encoding
         self.tf_period_ns = tf_period_ns(tf_rate_hz)
         self._last_state_ns: int | None = None
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -761,13 +767,23 @@ class Recorder:
         for name, blob in (attachments or {}).items():
             self._writer.add_attachment(0, 0, name, "application/toml", blob)
 
-    def _register(self, topic: str, key: type[Any] | str, name: str, schema: dict[str, Any]) -> int:
+    def _register(
+        self,
+        topic: str,
+        key: type[Any] | str,
+        name: str,
+        schema: dict[str, Any] | str,
+        message_encoding: str = "json",
+    ) -> int:
         sid = self._schemas.get(key)
         if sid is None:
-            sid = self._writer.register_schema(name, "jsonschema", json.dumps(schema).encode())
+            if isinstance(schema, str):  # a ros2msg definition
+                sid = self._writer.register_schema(name, cdr.SCHEMA_ENCODING, schema.encode())
+            else:
+                sid = self._writer.register_schema(name, "jsonschema", json.dumps(schema).encode())
             self._schemas[key] = sid
         ch = self._writer.register_channel(
-            topic, "json", sid, {"format_version": str(messages.FORMAT_VERSION)}
+            topic, message_encoding, sid, {"format_version": str(messages.FORMAT_VERSION)}
         )
         self._channels[topic] = ch
         self._seq[topic] = 0
@@ -777,8 +793,25 @@ class Recorder:
     def _channel(self, topic: str, cls: type[Any]) -> int:
         ch = self._channels.get(topic)
         if ch is None:
-            ch = self._register(topic, cls, f"flowrig.{cls.__name__}", messages.json_schema(cls))
+            lay = self.layout(cls)
+            if lay is not None:
+                ch = self._register(
+                    topic, cls, lay.schema_name, lay.schema_text, cdr.MESSAGE_ENCODING
+                )
+            else:
+                ch = self._register(
+                    topic, cls, f"flowrig.{cls.__name__}", messages.json_schema(cls)
+                )
         return ch
+
+    def layout(self, cls: type[Any]) -> cdr.Layout | None:
+        """The CDR layout this log encodes ``cls`` with; None where it is JSON."""
+        return cdr.LAYOUTS.get(cls) if self.encoding == "cdr" else None
+
+    def encode(self, msg: Any) -> bytes:
+        """``msg``'s payload in this log (:meth:`write_encoded` takes it)."""
+        lay = self.layout(type(msg))
+        return messages.encode(msg) if lay is None else lay.encode_msg(msg)
 
     def _add(
         self, ch: int, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None
@@ -800,7 +833,7 @@ class Recorder:
         frame transform).
 
         ``log_time_ns`` is when it was logged on the run's clock."""
-        self.write_encoded(topic, type(msg), messages.encode(msg), log_time_ns, publish_time_ns)
+        self.write_encoded(topic, type(msg), self.encode(msg), log_time_ns, publish_time_ns)
         if type(msg) is StateMsg and self.transform_due(log_time_ns):
             self.write_transform(frame_transform_json(msg, log_time_ns), log_time_ns)
 
@@ -821,7 +854,7 @@ class Recorder:
         log_time_ns: int,
         publish_time_ns: int | None = None,
     ) -> None:
-        """Append a message already encoded by :func:`rig.messages.encode` (no ``/tf``)."""
+        """Append a message already encoded by :meth:`encode` (no ``/tf``)."""
         self._add(self._channel(topic, cls), topic, data, log_time_ns, publish_time_ns)
 
     def write_batch(

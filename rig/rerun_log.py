@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from rig.cdr import LAYOUTS
 from rig.config import RigConfig
 from rig.forked import Forked
 from rig.iosink import _wire_class
@@ -116,9 +117,13 @@ class _Packed:
         self.topics: dict[str, tuple[Any, Any, Any, Any]] = {}
 
 
-def _encode_all(cls: type[Any], columns: list[Any]) -> list[bytes]:
-    """Each row of ``columns`` (one iterable per field of ``cls``) as rig.messages.encode
-    gives it, through the I/O process's struct of ``cls``."""
+def _encode_all(encoding: str, cls: type[Any], columns: list[Any]) -> list[bytes]:
+    """Each row of ``columns`` (one iterable per field of ``cls``) as the recorder of a log of
+    ``encoding`` (log.encoding) encodes it: JSON as rig.messages.encode gives it, through the
+    I/O process's struct of ``cls``; CDR by the layout's encoder (rig.cdr)."""
+    lay = LAYOUTS.get(cls) if encoding == "cdr" else None
+    if lay is not None:
+        return list(map(lay.encode, zip(*columns, strict=False)))  # some columns repeat()
     return encode_many(map(_wire_class(cls), *columns))
 
 
@@ -167,6 +172,7 @@ def build_messages(
     if "imu" in want:
         got["imu"].add(
             _encode_all(
+                cfg.log.encoding,
                 ImuMsg,
                 [
                     t_s,
@@ -193,6 +199,7 @@ def build_messages(
                 omega[j] = tuple(computed[j])
         got["state"].add(
             _encode_all(
+                cfg.log.encoding,
                 StateMsg,
                 [
                     t_s,
@@ -224,6 +231,7 @@ def build_messages(
         seg_mode = [names[int(c)] for c in cps[:, cc.CP_SATURATION].tolist()]
         got["control"].add(
             _encode_all(
+                cfg.log.encoding,
                 ControlMsg,
                 [
                     t_s,
@@ -250,11 +258,12 @@ def build_messages(
     if "probes" in want:
         _probes(run, cfg, got["probes"], lo, hi)
     if "esc" in want:
-        _escs(run, got["esc"], lo, hi)
+        _escs(run, cfg, got["esc"], lo, hi)
     if "wind" in want:
         status = [cc.STATUS_NAMES[int(c)] for c in out[:, cc.OUT_STATUS].tolist()]
         got["wind"].add(
             _encode_all(
+                cfg.log.encoding,
                 WindMsg,
                 [
                     t_s,
@@ -273,7 +282,7 @@ def build_messages(
     if "events" in want:
         _events(run, got["events"], lo, hi)
     if "loop" in want:
-        _stats(run, got["loop"], lo, hi)
+        _stats(run, cfg, got["loop"], lo, hi)
     if "calibration" in want:
         key_lo, key_hi = (lo + 1) * SLOTS if lo else 0, (hi + 1) * SLOTS
         for key, topic, msg, lt in run.captured:
@@ -370,6 +379,7 @@ def _probes(run: KernelRun, cfg: RigConfig, dst: _Out, lo: int, hi: int) -> None
     temp = [math.nan if r.temperature_K is None else r.temperature_K for r in kept]
     dst.add(
         _encode_all(
+            cfg.log.encoding,
             ProbeMsg,
             [
                 t_s_a.tolist(),
@@ -385,7 +395,7 @@ def _probes(run: KernelRun, cfg: RigConfig, dst: _Out, lo: int, hi: int) -> None
     )
 
 
-def _escs(run: KernelRun, dst: _Out, lo: int, hi: int) -> None:
+def _escs(run: KernelRun, cfg: RigConfig, dst: _Out, lo: int, hi: int) -> None:
     """The new ESC telemetry of ticks lo to hi - 1: of each ESC's samples in a tick the last,
     if its time differs from that ESC's sample of the last tick it had one (EscBank.telemetry
     and the Loop's filter), in ESC order (Loop.put_tick's EscMsg)."""
@@ -410,6 +420,7 @@ def _escs(run: KernelRun, dst: _Out, lo: int, hi: int) -> None:
 
     dst.add(
         _encode_all(
+            cfg.log.encoding,
             EscMsg,
             [
                 ((t[sel] - run.t0) * 1e-9).tolist(),
@@ -486,7 +497,7 @@ def _events(run: KernelRun, dst: _Out, lo: int, hi: int) -> None:
     dst.add(datas, times, keys)
 
 
-def _stats(run: KernelRun, dst: _Out, lo: int, hi: int) -> None:
+def _stats(run: KernelRun, cfg: RigConfig, dst: _Out, lo: int, hi: int) -> None:
     """Loop statistics every STATS_EVERY ticks: :func:`rig.runtime.stats_message` of the
     aggregates LoopStats.record keeps (the periods between the ticked samples in integer ns,
     their sequence gaps, and no time between sample and command)."""
@@ -521,6 +532,7 @@ def _stats(run: KernelRun, dst: _Out, lo: int, hi: int) -> None:
         gaps = seqs[1:] - seqs[:-1] - 1
         run.missed = np.concatenate(([0], np.cumsum(np.where(gaps > 0, gaps, 0))))
     missed = run.missed
+    lay = LAYOUTS.get(LoopStatsMsg) if cfg.log.encoding == "cdr" else None
     datas = []
     for i, (j, u, v) in enumerate(zip(at.tolist(), w_lo.tolist(), w_hi.tolist(), strict=True)):
         msg = stats_message(
@@ -538,7 +550,7 @@ def _stats(run: KernelRun, dst: _Out, lo: int, hi: int) -> None:
             missed_imu=int(missed[j]),
             dropped=0,
         )
-        datas.append(encode(msg))
+        datas.append(encode(msg) if lay is None else lay.encode_msg(msg))
     dst.add(datas, run.t_ns[at], (at + 1) * SLOTS + SLOT_LOOP)
 
 
@@ -564,6 +576,7 @@ def write_log(run: KernelRun, cfg: RigConfig, path: Path) -> None:
                 metadata=log_metadata(cfg, "rerun"),
                 attachments=_attachments(cfg),
                 tf_rate_hz=cfg.log.tf_rate_hz,
+                encoding=cfg.log.encoding,
             )
         except OSError as err:
             raise LogError(f"{path}: cannot write the re-run's log: {err}") from err
