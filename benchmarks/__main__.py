@@ -9,6 +9,7 @@ import time
 
 SUITES = {
     "loop": "benchmarks.bench_loop",
+    "log": "benchmarks.bench_log",
     "bus": "benchmarks.bench_bus",
     "sim": "benchmarks.bench_sim",
     "core": "benchmarks.bench_core",
