@@ -841,11 +841,18 @@ def _io_main(
 
     def write_failed(err: OSError | str) -> None:
         # Stop recording (the file keeps what reached it), go on publishing and serving, and
-        # tell the control process, which stops the motors.
+        # tell the control process, which stops the motors. A message the log cannot encode
+        # (str) leaves a disk that works: the log is finished, its open chunk kept.
         nonlocal recorder, failed
         failed = True
         if recorder is not None:
-            recorder.abort()
+            try:
+                if isinstance(err, str):
+                    recorder.close()
+                else:
+                    recorder.abort()
+            except OSError:
+                recorder.abort()
         recorder = None
         text = err if isinstance(err, str) else _write_error(str(log_path), err)
         if bridge is not None:

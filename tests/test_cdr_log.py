@@ -153,3 +153,28 @@ def test_a_damaged_cdr_payload_names_its_channel(tmp_path: Path) -> None:
     with pytest.raises(LogError, match="channel 'state'"):
         list(iter_messages_reference(p))
     assert LAYOUTS[StateMsg].decode(rec.encode(msg)) == msg
+
+
+def test_a_value_cdr_cannot_hold_stops_the_recording_with_a_reason(tmp_path: Path) -> None:
+    import time
+
+    from rig.iosink import ProcessSink, SinkError
+
+    log = tmp_path / "x.mcap"
+    sink = ProcessSink(
+        log, chunk_size=1024, metadata={}, attachments={}, block_when_full=True, encoding="cdr"
+    )
+    good = StateMsg(0.0, 1, (0, 0, 0, 1.0), (0, 0, 0), (0, 0, 0, 1.0), (0, 0, 0), (0, 0, 0),
+                    0.0, 0.0, "ACTIVE")  # fmt: skip
+    sink.put("state", good, 1)
+    sink.put("state", replace(good, seq=1.5), 2)  # type: ignore[arg-type]  # not an int
+    sink.flush()
+    deadline = time.monotonic() + 20.0
+    while sink.check() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    reason = sink.check()
+    assert reason is not None and "a state message has no CDR encoding" in reason
+    with pytest.raises(SinkError):
+        sink.close()
+    got = list(iter_messages(log, ["state"]))  # what reached the log reads
+    assert [(m.topic, m.data.get("seq")) for m in got] == [("state", 1)], got
