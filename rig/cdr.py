@@ -128,6 +128,8 @@ class Layout:
         """``n`` payloads, from one column per field (an array of n values, or n rows of a
         tuple's values; a string column may be a sequence of str): (one buffer of them all,
         each one's start, each one's length)."""
+        if n == 0:
+            return b"", np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
         rec = np.zeros(n, dtype=self.dtype)
         rec["header"] = _HEADER_U32
         for f in self.fields:
@@ -177,7 +179,12 @@ class Layout:
                 f"{self.schema_name}: message {i} has {int(size[i])} bytes, shorter than the"
                 f" {self.prefix} of its fixed part"
             )
-        fixed = data[starts[:, None] + np.arange(self.prefix)].view(self.dtype).reshape(n)
+        # Each fixed part cut out and joined (bytes.join: a fancy index of n x prefix int64
+        # positions cost several times more), then read as one array.
+        view = memoryview(data)
+        at = starts.tolist()
+        parts = map(view.__getitem__, map(slice, at, (starts + self.prefix).tolist()))
+        fixed = np.frombuffer(b"".join(parts), dtype=self.dtype)
         bad = np.flatnonzero(fixed["header"] != _HEADER_U32)
         if bad.size:
             i = int(bad[0])
@@ -207,16 +214,14 @@ class Layout:
                 f"{self.schema_name}: message {i}'s string of {int(length[i])} bytes does not end"
                 " the message"
             )
-        width = int(length.max())
-        text_at = starts + self.tail_at + 4
-        cells = data[np.minimum(text_at[:, None] + np.arange(width), ends[:, None] - 1)]
-        cells[np.arange(width)[None, :] >= length[:, None]] = 0
-        uniq, codes = np.unique(cells, axis=0, return_inverse=True)
-        names = []
-        for i, row in enumerate(uniq):
-            k = int(np.flatnonzero(codes.reshape(-1) == i)[0])
-            names.append(_string_text(self, bytes(row[: int(length[k])]), k))
-        out[self.string] = [names[c] for c in codes.reshape(-1).tolist()]
+        # The few distinct texts (modes, statuses, names), each checked and decoded once.
+        spans = map(slice, (starts + self.tail_at + 4).tolist(), ends.tolist())
+        texts = list(map(bytes, map(view.__getitem__, spans)))
+        known: dict[bytes, str] = {}
+        for i, raw in enumerate(texts):
+            if raw not in known:
+                known[raw] = _string_text(self, raw, i)
+        out[self.string] = list(map(known.__getitem__, texts))
         return out
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -89,23 +90,32 @@ def default_log_path(cfg: RigConfig, kind: str) -> Path:
     return path
 
 
+# The module each recorded package is imported as, where its name differs.
+_MODULES = {"eclipse-zenoh": "zenoh", "python-can": "can"}
+
+
 def _git_revision() -> str:
     """The source tree's git revision (and "+dirty"), or "" outside a checkout."""
     import subprocess
 
     root = Path(__file__).resolve().parent.parent
     try:
-        rev = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+        # One git: "# branch.oid <sha>" (or "(initial)"), then a line per changed tracked file.
+        out = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain=v2", "--branch", "-uno"],
             capture_output=True,
             text=True,
             timeout=5,
-        ).stdout.strip()
+        ).stdout
     except (OSError, subprocess.SubprocessError):
         return ""
+    rev, dirty = "", False
+    for line in out.splitlines():
+        if line.startswith("# branch.oid "):
+            rev = line.split()[2]
+            rev = "" if rev == "(initial)" else rev
+        elif line and not line.startswith("#"):
+            dirty = True
     return f"{rev}{'+dirty' if dirty and rev else ''}"
 
 
@@ -118,6 +128,12 @@ def log_metadata(cfg: RigConfig, mode: str) -> dict[str, dict[str, str]]:
     from rig import __version__
 
     def version(pkg: str) -> str:
+        # A loaded module's own __version__ where it has one (importlib.metadata parses the
+        # package's METADATA file: 3-4 ms each here, a tenth of a 10 s re-run's write).
+        mod = sys.modules.get(_MODULES.get(pkg, pkg))
+        v = getattr(mod, "__version__", None)
+        if isinstance(v, str) and v:
+            return v
         try:
             return md.version(pkg)
         except md.PackageNotFoundError:

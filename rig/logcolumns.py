@@ -2,9 +2,12 @@
 
 Where every chunk of a log has its message indexes, the payloads of a topic are cut out of the
 decompressed chunks by those indexes and decoded a batch at a time, as one JSON array, by a
-msgspec decoder of typed records (the fields the caller needs, the others skipped). A log this
-reader does not take (truncated, no indexes) gets None, and the caller reads it message by
-message (:func:`rig.logio.iter_messages`).
+msgspec decoder of typed records (the fields the caller needs, the others skipped). A CDR
+channel (``log.encoding = "cdr"``, rig.cdr) is decoded to numpy columns instead, and its
+records are named tuples of every field built from them (what a JSON decoder of the same
+fields gives, with NaN where JSON has null). A log this reader does not take (truncated, no
+indexes) gets None, and the caller reads it message by message
+(:func:`rig.logio.iter_messages`).
 
 Moved here from rig/replay.py, so that ``rig report`` reads columns without importing the
 re-run's runtime, devices and simulator.
@@ -15,19 +18,26 @@ from __future__ import annotations
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass
+from itertools import repeat
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rig.logio import (
     _CHUNK,
     _MAGIC,
     _MSG,
+    _OP_SCHEMA,
     LogError,
+    _channel_record,
     _decompress,
     _records,
+    _schema_record,
     _string,
     _Unsupported,
 )
+
+if TYPE_CHECKING:
+    from rig.cdr import Layout
 
 _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_INDEX = 0x04, 0x05, 0x06, 0x07
 _OP_DATA_END, _OP_FOOTER = 0x0F, 0x02
@@ -39,20 +49,21 @@ _ENTRY = struct.Struct("<QQ")
 _MSG_DATA = 9 + _MSG.size  # a message record's payload starts here
 
 
-def _plan(
-    path: Path,
-) -> tuple[bytes, dict[int, str], list[tuple[int, int, list[tuple[int, int, int]], bool]]] | None:
+def _plan(path: Path) -> _Plan | None:
     """The data section's chunks, each with its message indexes ((channel, start, end) of
     the entries) and whether they can be trusted: the chunk has some and a record other than
     a message index follows them (the writer finished that chunk's indexes). None when the log
     has what this reader leaves to iter_messages (no magic, messages outside chunks, an index
-    naming a channel not declared at the top level, a channel whose payloads are not JSON)."""
+    naming a channel not declared at the top level, a channel whose payloads are neither JSON
+    nor CDR of a rig.cdr layout). With the plan: the CDR channels' layouts, by channel id."""
     if not path.is_file():
         raise LogError(f"{path}: no such log file")
     buf = path.read_bytes()
     if not buf.startswith(_MAGIC):
         return None
     channels: dict[int, str] = {}
+    schemas: dict[int, tuple[str, str, bytes]] = {}
+    layouts: dict[int, Layout] = {}
     chunks: list[tuple[int, int, list[tuple[int, int, int]], bool]] = []
     current: tuple[int, int, list[tuple[int, int, int]]] | None = None
 
@@ -74,11 +85,18 @@ def _plan(
         close(True)
         if op == _OP_CHUNK:
             current = (a, b, [])
+        elif op == _OP_SCHEMA:
+            sid, schema = _schema_record(buf, a)
+            schemas[sid] = schema
         elif op == _OP_CHANNEL:
-            (cid,) = _U16.unpack_from(buf, a)
-            topic, at = _string(buf, a + 4)
-            if _string(buf, at)[0] != "json":
-                return None  # CDR (log.encoding): read message by message, as JSON values
+            cid, sid, topic, encoding = _channel_record(buf, a)
+            if encoding == "cdr":
+                lay = _layout(schemas.get(sid))
+                if lay is None:
+                    return None  # iter_messages says what it is
+                layouts[cid] = lay
+            elif encoding != "json":
+                return None
             channels[cid] = topic
         elif op == _OP_MESSAGE:
             return None
@@ -88,7 +106,74 @@ def _plan(
     for _a, _b, idx, trusted in chunks:
         if trusted and any(cid not in channels for cid, _ia, _ib in idx):
             return None
-    return buf, channels, chunks
+    return buf, channels, chunks, layouts
+
+
+def _layout(schema: tuple[str, str, bytes] | None) -> Layout | None:
+    """The rig.cdr layout whose ros2msg schema this is (name, encoding, data); None for any
+    other."""
+    from rig.cdr import BY_SCHEMA, SCHEMA_ENCODING
+
+    if schema is None or schema[1] != SCHEMA_ENCODING:
+        return None
+    lay = BY_SCHEMA.get(schema[0])
+    return lay if lay is not None and schema[2] == lay.schema_text.encode() else None
+
+
+def _fields_of(decoder: Any, lay: Layout) -> tuple[str, ...]:
+    """The fields a topic's decoder keeps (those of its msgspec Decoder's ``list[Struct]``),
+    to build a CDR topic's records of; every field of the layout for any other decoder."""
+    tp = getattr(getattr(decoder, "__self__", None), "type", None)
+    args: tuple[Any, ...] = getattr(tp, "__args__", ())
+    fields = getattr(args[0], "__struct_fields__", None) if len(args) == 1 else None
+    if fields is None or not set(fields) <= set(lay.order):
+        return lay.order
+    return tuple(fields)
+
+
+def _rows_of(cols: dict[str, Any], fields: tuple[str, ...]) -> list[Any]:
+    """Named tuples of ``fields`` of a CDR topic's columns (tuples for the array fields)."""
+    row = _row_class(fields)
+    lists: list[Any] = []
+    for name in fields:
+        v = cols[name]
+        if isinstance(v, list):
+            lists.append(v)
+        elif v.ndim == 2:
+            lists.append(list(zip(*v.T.tolist(), strict=True)))
+        else:
+            lists.append(v.tolist())
+    # tuple.__new__ of each, in C (namedtuple's _make is Python: 2 us a row here)
+    return list(map(tuple.__new__, repeat(row), zip(*lists, strict=True)))
+
+
+def _joined_columns(lay: Layout, parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """The columns of a CDR topic's batches, joined."""
+    import numpy as np
+
+    if len(parts) == 1:
+        return parts[0]
+    if not parts:
+        return lay.decode_columns(np.zeros(0, dtype=np.uint8), [], [])
+    out: dict[str, Any] = {}
+    for name, first in parts[0].items():
+        if isinstance(first, list):
+            out[name] = [x for p in parts for x in p[name]]
+        else:
+            out[name] = np.concatenate([p[name] for p in parts])
+    return out
+
+
+_ROWS: dict[tuple[str, ...], Any] = {}
+
+
+def _row_class(fields: tuple[str, ...]) -> Any:
+    cls = _ROWS.get(fields)
+    if cls is None:
+        from collections import namedtuple
+
+        cls = _ROWS[fields] = namedtuple("CdrRow", fields)
+    return cls
 
 
 @dataclass(slots=True)
@@ -100,15 +185,65 @@ class _Topic:
 
     tick: Any
     t_ns: Any
-    recs: list[Any]
+    recs: Any
+    """A list of records; for a CDR topic a :class:`_LazyRows` of :attr:`cols`."""
     key: Any
+    cols: dict[str, Any] | None = None
+    """A CDR topic's fields as columns (rig.cdr.Layout.decode_columns); None for JSON."""
+
+    def __len__(self) -> int:
+        return len(self.key)
+
+    def column(self, name: str) -> Any:
+        """Field ``name`` of every message: an array (n values, or n rows of a tuple's) of a
+        CDR topic, the records' values (a list) of a JSON one; a list of str for a string."""
+        if self.cols is not None:
+            return self.cols[name]
+        return [getattr(r, name) for r in self.recs]
+
+    def tuples(self, name: str) -> list[Any]:
+        """Field ``name`` of every message as a list of tuples (of a tuple field)."""
+        if self.cols is not None:
+            return list(zip(*self.cols[name].T.tolist(), strict=True))
+        return [getattr(r, name) for r in self.recs]
+
+
+class _LazyRows:
+    """The records of a CDR topic, named tuples of ``fields`` built from its columns when first
+    read: readers that take the columns (:meth:`_Topic.column`) never build them."""
+
+    def __init__(self, cols: dict[str, Any], fields: tuple[str, ...], n: int) -> None:
+        self._cols, self._fields, self._n = cols, fields, n
+        self._rows: list[Any] | None = None
+
+    def _built(self) -> list[Any]:
+        if self._rows is None:
+            self._rows = _rows_of(self._cols, self._fields)
+        return self._rows
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __bool__(self) -> bool:
+        return self._n > 0
+
+    def __getitem__(self, i: Any) -> Any:
+        return self._built()[i]
+
+    def __iter__(self) -> Any:
+        return iter(self._built())
 
 
 # Decompressed chunk bytes decoded together: one JSON-array decode per channel and batch.
 _BATCH_BYTES = 8 << 20
 
 
-_Plan = tuple[bytes, dict[int, str], list[tuple[int, int, list[tuple[int, int, int]], bool]]]
+_Plan = tuple[
+    bytes,
+    dict[int, str],
+    list[tuple[int, int, list[tuple[int, int, int]], bool]],
+    dict[int, "Layout"],
+]
 
 
 def _column_plan(path: Path) -> _Plan | None:
@@ -162,12 +297,14 @@ def read_columns(
         plan = _column_plan(path)
         if plan is None:
             return None
-    buf, channels, chunks = plan
+    buf, channels, chunks, layouts = plan
     decode = decoders
+    cdr_of = {channels[cid]: lay for cid, lay in layouts.items() if channels[cid] in topics}
     want = {cid: t for cid, t in channels.items() if t in topics}
     keys: dict[str, list[Any]] = {t: [] for t in topics}
     stamps: dict[str, list[Any]] = {t: [] for t in topics}
     recs: dict[str, list[Any]] = {t: [] for t in topics}
+    parts: dict[str, list[dict[str, Any]]] = {t: [] for t in topics}  # CDR columns, by batch
     lengths = np.arange(1, 9)
     batch: list[bytes] = []
     batch_chunk: list[int] = []
@@ -196,7 +333,11 @@ def read_columns(
             end = start + 9 + size
             if bool((size < _MSG.size).any()) or bool((end > limit).any()):
                 return False
-            if topic not in located:
+            if topic in located:
+                pass
+            elif topic in cdr_of:
+                parts[topic].append(cdr_of[topic].decode_columns(data, start + _MSG_DATA, end))
+            else:
                 recs[topic].extend(decode[topic](join(data, view, start + _MSG_DATA, end)))
             chunk_no = np.repeat(np.array(batch_chunk, dtype=np.int64)[where], counts)
             keys[topic].append((chunk_no << 40) + offsets)
@@ -233,19 +374,28 @@ def read_columns(
             held = 0
     if batch and not decode_batch():
         return None
-    ordered: dict[str, tuple[Any, Any, list[Any]]] = {}  # per topic: keys, times, records
+    # per topic: keys, times, records, CDR columns
+    ordered: dict[str, tuple[Any, Any, Any, dict[str, Any] | None]] = {}
     for t in topics:
         k = np.concatenate(keys[t]) if keys[t] else np.zeros(0, dtype=np.int64)
         ts = np.concatenate(stamps[t]) if stamps[t] else np.zeros(0, dtype=np.int64)
-        r = recs[t]
+        r: Any = recs[t]
+        cols = _joined_columns(cdr_of[t], parts[t]) if t in cdr_of and t not in located else None
         if k.size > 1 and not bool(np.all(k[1:] > k[:-1])):
             o = np.argsort(k, kind="stable")
             k, ts = k[o], ts[o]
             if r:
                 r = [r[i] for i in o.tolist()]
-        ordered[t] = (k, ts, r)
+            if cols is not None:
+                at = o.tolist()
+                cols = {
+                    n: [v[i] for i in at] if isinstance(v, list) else v[o] for n, v in cols.items()
+                }
+        if cols is not None:
+            r = _LazyRows(cols, _fields_of(decode.get(t), cdr_of[t]), len(k))
+        ordered[t] = (k, ts, r, cols)
     imu_keys = ordered["imu"][0] if "imu" in ordered else np.zeros(0, dtype=np.int64)
     return {
-        t: _Topic(np.searchsorted(imu_keys, k, side="right") - 1, ts, r, k)
-        for t, (k, ts, r) in ordered.items()
+        t: _Topic(np.searchsorted(imu_keys, k, side="right") - 1, ts, r, k, c)
+        for t, (k, ts, r, c) in ordered.items()
     }

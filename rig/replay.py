@@ -251,6 +251,15 @@ _LIST_DECODERS: dict[str, Callable[[Any], Any]] = {
 _OFFSET = operator.itemgetter(0)
 
 
+def _read_log_by_message(path: Path) -> Iterator[tuple[str, int, Any]]:
+    for m in iter_messages(path, _TOPICS):
+        d = m.data
+        dec = _DECODERS[m.topic]
+        if dec is not msgspec.json.decode:
+            d = dec(msgspec.json.encode(d))
+        yield m.topic, m.log_time_ns, d
+
+
 def _read_log(path: Path) -> Iterator[tuple[str, int, Any]]:
     """(topic, log time, decoded payload) of every message of :data:`_TOPICS` in file order,
     the same sequence as ``rig.logio.iter_messages(path, _TOPICS)`` (a test compares them)."""
@@ -259,14 +268,12 @@ def _read_log(path: Path) -> Iterator[tuple[str, int, Any]]:
     except _Unsupported:
         plan = None
     if plan is None:
-        for m in iter_messages(path, _TOPICS):
-            d = m.data
-            dec = _DECODERS[m.topic]
-            if dec is not msgspec.json.decode:
-                d = dec(msgspec.json.encode(d))
-            yield m.topic, m.log_time_ns, d
+        yield from _read_log_by_message(path)
         return
-    buf, channels, chunks = plan
+    buf, channels, chunks, layouts = plan
+    if layouts:  # CDR channels: message by message, as JSON values (the reference's way)
+        yield from _read_log_by_message(path)
+        return
     want = {cid: (t, _DECODERS[t]) for cid, t in channels.items() if t in _DECODERS}
     unpack_msg = _MSG.unpack_from
     unpack_len = _U64.unpack_from
@@ -855,8 +862,8 @@ class KernelRun:
     loop: Loop | None = None
     clock: ManualClock | None = None
     cols: dict[str, _Topic] | None = None
-    imu: list[Any] | None = None
-    """The runnable ticks' IMU records (the reference's _ImuRec)."""
+    imu: _Ticks | None = None
+    """The runnable ticks' IMU messages."""
     t_ns: Any = None
     """(ticks,) the samples' log times."""
     t_s: Any = None
@@ -880,6 +887,46 @@ class KernelRun:
     captured: list[tuple[int, str, Any, int]] | None = None
     """(order key, topic, message, log time) the Loop put while the run was prepared: the
     logged calibrations, at their place between ticks."""
+
+
+class _Ticks:
+    """A topic's messages at the runnable ticks (positions ``at`` in it; None: all), from tick
+    ``lo`` to ``hi``: its fields as columns (:meth:`_Topic.column`) or as the values the
+    reference decodes (:meth:`values`)."""
+
+    def __init__(self, topic: _Topic, at: Any, lo: int = 0, hi: int | None = None) -> None:
+        self.topic, self.at = topic, at
+        n = len(topic) if at is None else len(at)
+        self.lo, self.hi = lo, n if hi is None else hi
+
+    def __len__(self) -> int:
+        return self.hi - self.lo
+
+    def __getitem__(self, span: slice) -> _Ticks:
+        a, b, _step = span.indices(len(self))
+        return _Ticks(self.topic, self.at, self.lo + a, self.lo + b)
+
+    def column(self, name: str) -> Any:
+        """The field at these ticks: an array for a CDR topic, else a list."""
+        v = self.topic.column(name)
+        if self.at is not None:
+            v = v[self.at] if not isinstance(v, list) else [v[i] for i in self.at.tolist()]
+        return v[self.lo : self.hi]
+
+    def values(self, name: str, where: Any = None) -> list[Any]:
+        """The field as Python values (tuples for a tuple field), of the ticks ``where`` (a
+        boolean mask over these ticks) or all."""
+        import numpy as np
+
+        v = self.column(name)
+        if where is not None:
+            v = v[where] if not isinstance(v, list) else [v[i] for i in np.flatnonzero(where)]
+        if isinstance(v, list):
+            return v
+        if v.ndim == 2:
+            return list(zip(*v.T.tolist(), strict=True))
+        out: list[Any] = v.tolist()
+        return out
 
 
 class _Capture:
@@ -966,7 +1013,7 @@ def _compiled_run(
         )  # the wind estimates only placed, for _late_probes
     except msgspec.ValidationError:
         return None
-    if cols is None or not cols["imu"].recs:
+    if cols is None or not len(cols["imu"]):
         return None
     clock = ManualClock(0)
     capture = _Capture() if full else None
@@ -986,18 +1033,19 @@ def _compiled_run(
     )
     sup = loop.supervisor
     imu_all, state = cols["imu"], cols["state"]
-    n_imu = len(imu_all.recs)
+    n_imu = len(imu_all)
     # The mode and setpoint of each tick: its (last) state message; a tick without one is not
     # run (the reference skips it, with its events and calibration).
+    s_mode, s_qd = list(state.column("mode")), state.tuples("quaternion_d_xyzw")
     if np.array_equal(state.tick, np.arange(n_imu)):
-        mode_of: list[Any] = [r.mode for r in state.recs]
-        qd_of: list[Any] = [r.quaternion_d_xyzw for r in state.recs]
+        mode_of: list[Any] = s_mode
+        qd_of: list[Any] = s_qd
         runnable = list(range(n_imu))
     else:
         mode_of, qd_of = [None] * n_imu, [()] * n_imu
-        for k, r in zip(state.tick.tolist(), state.recs, strict=True):
+        for k, md, qd in zip(state.tick.tolist(), s_mode, s_qd, strict=True):
             if k >= 0:
-                mode_of[k], qd_of[k] = r.mode, r.quaternion_d_xyzw
+                mode_of[k], qd_of[k] = md, qd
         runnable = [k for k in range(n_imu) if mode_of[k] is not None]
     if not runnable:
         return None
@@ -1019,7 +1067,7 @@ def _compiled_run(
         else:
             cals.setdefault(k, []).append((t, d))
     imu_t_ns = imu_all.t_ns
-    t0 = int(imu_t_ns[0]) - round(imu_all.recs[0].t_s * 1e9)
+    t0 = int(imu_t_ns[0]) - round(float(imu_all.column("t_s")[0]) * 1e9)
     loop.set_time_origin(t0)
 
     # New probe samples of each runnable tick (ProbeArray.latest, then the Loop's filter):
@@ -1030,9 +1078,9 @@ def _compiled_run(
     row[runnable] = np.arange(m)
     pr_all = cols["probes"]
     p_tick = pr_all.tick
-    p_probe = np.array([r.probe for r in pr_all.recs], dtype=np.int64)
-    p_seq = np.array([r.seq for r in pr_all.recs], dtype=np.int64)
-    p_dp = np.array([r.differential_pressure_Pa for r in pr_all.recs], dtype=np.float64)
+    p_probe = np.asarray(pr_all.column("probe"), dtype=np.int64).reshape(-1)
+    p_seq = np.asarray(pr_all.column("seq"), dtype=np.int64).reshape(-1)
+    p_dp = np.asarray(pr_all.column("differential_pressure_Pa"), dtype=np.float64).reshape(-1)
     p_row = np.where(
         (p_tick >= 0) & ~_late_probes(pr_all, cols["wind"]), row[np.maximum(p_tick, 0)], -1
     )
@@ -1042,9 +1090,9 @@ def _compiled_run(
     pt_a = (pr_all.t_ns[sel] - t0) * 1e-9
     pdp_a = p_dp[sel]
 
-    imu = imu_all.recs if m == n_imu else [imu_all.recs[k] for k in runnable]
-    quat = np.array([d.quaternion_xyzw for d in imu], dtype=np.float64)
-    omega = np.array([d.omega_B_rad_s for d in imu], dtype=np.float64)
+    imu = _Ticks(imu_all, None if m == n_imu else np.array(runnable, dtype=np.int64))
+    quat = np.array(imu.column("quaternion_xyzw"), dtype=np.float64)  # a C-contiguous copy
+    omega = np.array(imu.column("omega_B_rad_s"), dtype=np.float64)
     if quat.shape != (m, 4) or omega.shape != (m, 3):
         return None
     if not (np.isfinite(quat).all() and np.isfinite(omega).all()):
@@ -1120,7 +1168,7 @@ def _compiled_run(
         if not level_now:
             level[j] = False
             try:
-                R = R_flat_from_quat(imu[j].quaternion_xyzw)
+                R = R_flat_from_quat(tuple(quat[j].tolist()))
             except ValueError:
                 return None
             E = setpoint.R_d.T @ np.array(R, dtype=float).reshape(3, 3)

@@ -17,6 +17,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
+from rig.cdr import CdrError
 from rig.logcolumns import read_columns
 from rig.logio import LogError, iter_messages, read_metadata
 from rig.summary import SummaryTracker
@@ -194,8 +195,8 @@ def _spans_from_columns(p: Path) -> tuple[list[_Span], list[dict[str, Any]]] | N
     reader does not take (no complete indexes, other fields, a ``seq`` that does not rise)."""
     try:
         cols = read_columns(p, tuple(_DECODERS), _DECODERS)  # LogError if there is no file
-    except (msgspec.ValidationError, msgspec.DecodeError):
-        return None
+    except (msgspec.ValidationError, msgspec.DecodeError, CdrError):
+        return None  # read message by message: its errors name the channel
     if cols is None:
         return None
     states = cols["state"].recs

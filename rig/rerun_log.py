@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import gc
 import math
-from itertools import accumulate, repeat
+from itertools import accumulate, islice, repeat
 from pathlib import Path
 from typing import Any
 
@@ -98,9 +98,13 @@ class _Out:
         self.t_ns: list[Any] = []
         self.keys: list[Any] = []
 
-    def add(self, datas: list[bytes], t_ns: Any, keys: Any) -> None:
-        self.pieces.extend(datas)
-        self.lengths.append(np.fromiter(map(len, datas), dtype=np.int64, count=len(datas)))
+    def add(self, datas: list[bytes] | _Joined, t_ns: Any, keys: Any) -> None:
+        if isinstance(datas, _Joined):
+            self.pieces.append(datas.buf)
+            self.lengths.append(datas.lengths)
+        else:
+            self.pieces.extend(datas)
+            self.lengths.append(np.fromiter(map(len, datas), dtype=np.int64, count=len(datas)))
         self.t_ns.append(np.asarray(t_ns, dtype=np.int64))
         self.keys.append(np.asarray(keys, dtype=np.int64))
 
@@ -117,14 +121,28 @@ class _Packed:
         self.topics: dict[str, tuple[Any, Any, Any, Any]] = {}
 
 
-def _encode_all(encoding: str, cls: type[Any], columns: list[Any]) -> list[bytes]:
+class _Joined:
+    """Payloads in one buffer, one after another, with their lengths (a CDR topic's)."""
+
+    def __init__(self, buf: bytes, lengths: Any) -> None:
+        self.buf, self.lengths = buf, lengths
+
+
+def _encode_all(encoding: str, cls: type[Any], columns: list[Any]) -> list[bytes] | _Joined:
     """Each row of ``columns`` (one iterable per field of ``cls``) as the recorder of a log of
     ``encoding`` (log.encoding) encodes it: JSON as rig.messages.encode gives it, through the
     I/O process's struct of ``cls``; CDR by the layout's encoder (rig.cdr)."""
     lay = LAYOUTS.get(cls) if encoding == "cdr" else None
-    if lay is not None:
-        return list(map(lay.encode, zip(*columns, strict=False)))  # some columns repeat()
-    return encode_many(map(_wire_class(cls), *columns))
+    if lay is None:
+        return encode_many(map(_wire_class(cls), *columns))
+    # CDR: the whole topic from columns at once (rig.cdr), then cut into payloads
+    n = min(len(c) for c in columns if not isinstance(c, repeat))
+    cols = {
+        name: list(islice(c, n)) if isinstance(c, repeat) else c
+        for name, c in zip(lay.order, columns, strict=True)
+    }
+    buf, _starts, lengths = lay.encode_columns(cols, n)
+    return _Joined(buf, lengths)
 
 
 def _rows(a: Any) -> list[Any]:
@@ -165,9 +183,14 @@ def build_messages(
     seg = run.segment[lo:hi]
     cps = np.array(run.cps)
 
-    def vec(at: int, k: int = 3) -> list[Any]:
-        """Each tick's ``k`` values from OUT_* index ``at`` on."""
-        return _rows(out[:, at : at + k])
+    cdr = cfg.log.encoding == "cdr"
+    rows = np.ascontiguousarray if cdr else _rows  # CDR takes arrays
+    # The logged IMU fields: arrays for CDR, else the values the reference decodes
+    col = imu.column if cdr else imu.values
+
+    def vec(at: int, k: int = 3) -> Any:
+        """Each tick's ``k`` values from OUT_* index ``at`` on (rows of a list, or an array)."""
+        return rows(out[:, at : at + k])
 
     if "imu" in want:
         got["imu"].add(
@@ -176,27 +199,32 @@ def build_messages(
                 ImuMsg,
                 [
                     t_s,
-                    [d.seq for d in imu],
-                    [d.device_time_ns for d in imu],
-                    [d.quaternion_xyzw for d in imu],
-                    [d.omega_B_rad_s for d in imu],
-                    [d.accel_B_m_s2 for d in imu],
+                    col("seq"),
+                    col("device_time_ns"),
+                    col("quaternion_xyzw"),
+                    col("omega_B_rad_s"),
+                    col("accel_B_m_s2"),
                 ],
             ),
             t_ns,
             tick_key + SLOT_IMU,
         )
-    quats = [d.quaternion_xyzw for d in imu]
+    quats = col("quaternion_xyzw")
     if "state" in want:
         # The rate the controller used: as logged unless a gyro bias was subtracted.
         gb = cps[:, [cc.CP_GB0, cc.CP_GB1, cc.CP_GB2]]
         has_gb = ~((gb[:, 0] == 0.0) & (gb[:, 1] == 0.0) & (gb[:, 2] == 0.0))
-        omega: list[Any] = [d.omega_B_rad_s for d in imu]
+        omega: Any = col("omega_B_rad_s")
         if has_gb.any():
             tick_gb = has_gb[seg]
             computed = vec(cc.OUT_OMEGA)
-            for j in np.flatnonzero(tick_gb).tolist():
-                omega[j] = tuple(computed[j])
+            if cdr:
+                omega = np.array(omega, dtype=np.float64)
+                omega[tick_gb] = computed[tick_gb]
+            else:
+                omega = list(omega)
+                for j in np.flatnonzero(tick_gb).tolist():
+                    omega[j] = tuple(computed[j])
         got["state"].add(
             _encode_all(
                 cfg.log.encoding,
@@ -222,7 +250,7 @@ def build_messages(
         due = transforms_due(t_ns, period, int(run.t_ns[lo - 1]) if lo else None)
         tf_t = t_ns[due]
         got[TF_TOPIC].add(
-            frame_transforms_json([quats[i] for i in np.flatnonzero(due).tolist()], tf_t.tolist()),
+            frame_transforms_json(imu.values("quaternion_xyzw", due), tf_t.tolist()),
             tf_t,
             tick_key[due] + SLOT_TF,
         )
@@ -238,7 +266,7 @@ def build_messages(
                     seq,
                     vec(cc.OUT_THRUST, 4),
                     vec(cc.OUT_DEMAND, 4),
-                    _rows(out[:, cc.OUT_SATURATED : cc.OUT_SATURATED + 4] != 0.0),
+                    rows(out[:, cc.OUT_SATURATED : cc.OUT_SATURATED + 4] != 0.0),
                     vec(cc.OUT_V),
                     vec(cc.OUT_V_APPLIED),
                     vec(cc.OUT_DELTA),
@@ -248,7 +276,7 @@ def build_messages(
                     vec(cc.OUT_M_FF),
                     [seg_mode[i] for i in seg.tolist()],
                     (out[:, cc.OUT_USE_FF] != 0.0).tolist(),
-                    _rows(run.cmd[lo:hi]),
+                    rows(run.cmd[lo:hi]),
                     repeat(0.0, m),  # IMU sample to command: no time passes in a re-run
                 ],
             ),
@@ -528,7 +556,7 @@ def _stats(run: KernelRun, cfg: RigConfig, dst: _Out, lo: int, hi: int) -> None:
         for i, v in zip(np.flatnonzero(full).tolist(), maxima, strict=True):
             w_max[i] = v
     if run.missed is None:  # the whole log's, once
-        seqs = np.array([d.seq for d in run.imu], dtype=np.int64)
+        seqs = np.asarray(run.imu.column("seq"), dtype=np.int64)
         gaps = seqs[1:] - seqs[:-1] - 1
         run.missed = np.concatenate(([0], np.cumsum(np.where(gaps > 0, gaps, 0))))
     missed = run.missed

@@ -159,3 +159,11 @@ def test_messages_without_a_fixed_layout_have_none() -> None:
     with pytest.raises(TypeError, match="more than one string"):
         layout(EventMsg)
     assert ControlMsg in LAYOUTS and "saturation_mode" in LAYOUTS[ControlMsg].schema_text
+
+
+def test_no_messages_is_no_bytes_and_no_rows() -> None:
+    for lay in LAYOUTS.values():
+        buf, starts, lengths = lay.encode_columns({n: [] for n in lay.order}, 0)
+        assert (buf, starts.size, lengths.size) == (b"", 0, 0)
+        cols = lay.decode_columns(np.zeros(0, np.uint8), starts, starts + lengths)
+        assert set(cols) == set(lay.order) and all(len(v) == 0 for v in cols.values())

@@ -113,30 +113,36 @@ async def test_rerun_of_a_cdr_log_and_a_cdr_rerun_log(
     pair: tuple[Path, Path], tmp_path: Path
 ) -> None:
     json_log, cdr_log = pair
-    a = await rerun(cdr_log, tmp_path / "a.mcap")
-    assert a.identical and a.max_abs_thrust_diff_N == 0.0 and a.ticks > 900
-    cdr_toml = variant_config(tmp_path, "cdr", ('encoding = "json"', 'encoding = "cdr"'))
-    # the compiled writer (rig.rerun_log) and the Python re-run, writing CDR from a JSON log
-    b = await rerun(json_log, tmp_path / "b.mcap", config=cdr_toml)
-    c = await rerun(json_log, tmp_path / "c.mcap", config=cdr_toml, compiled=False)
-    assert (b.engine, c.engine) == ("compiled", "python")
-    assert b.identical and c.identical and b.ticks == c.ticks == a.ticks
 
     def raw(p: Path) -> list[tuple[Any, ...]]:
         with p.open("rb") as fh:
             return [
-                (ch.topic, m.log_time, m.data, ch.message_encoding)
+                (ch.topic, m.sequence, m.log_time, m.data, ch.message_encoding)
                 for _s, ch, m in make_reader(fh).iter_messages(log_time_order=False)
             ]
 
-    rb, rc = raw(tmp_path / "b.mcap"), raw(tmp_path / "c.mcap")
-    assert rb == rc  # byte for byte
-    assert {t for t, _lt, _d, enc in rb if enc == "cdr"} == _CDR_TOPICS
-    ra = list(iter_messages(tmp_path / "a.mcap"))
-    rj = list(iter_messages(tmp_path / "c.mcap"))
-    assert len(ra) == len(rj) and all(
+    # A CDR log through the column reader and the compiled kernel, and through the reference
+    # (message by message): the same result, and the same new log byte for byte.
+    a = await rerun(cdr_log, tmp_path / "a.mcap")
+    a2 = await rerun(cdr_log, tmp_path / "a2.mcap", compiled=False)
+    assert (a.engine, a2.engine) == ("compiled", "python")
+    assert a.identical and a.max_abs_thrust_diff_N == 0.0 and a.ticks == a2.ticks > 900
+    ra = raw(tmp_path / "a.mcap")
+    assert ra == raw(tmp_path / "a2.mcap")
+    assert {t for t, _q, _lt, _d, enc in ra if enc == "cdr"} == _CDR_TOPICS
+    # A JSON log re-run with a configuration that logs CDR: both writers, byte for byte.
+    cdr_toml = variant_config(tmp_path, "cdr", ('encoding = "json"', 'encoding = "cdr"'))
+    b = await rerun(json_log, tmp_path / "b.mcap", config=cdr_toml)
+    c = await rerun(json_log, tmp_path / "c.mcap", config=cdr_toml, compiled=False)
+    assert (b.engine, c.engine) == ("compiled", "python")
+    assert b.identical and c.identical and b.ticks == c.ticks == a.ticks
+    rb = raw(tmp_path / "b.mcap")
+    assert rb == raw(tmp_path / "c.mcap")
+    # and what they hold is what the CDR log's re-run holds
+    ma, mb = list(iter_messages(tmp_path / "a.mcap")), list(iter_messages(tmp_path / "b.mcap"))
+    assert len(ma) == len(mb) and all(
         x.topic == y.topic and (x.topic == "calibration" or _same(x.data, y.data))
-        for x, y in zip(ra, rj, strict=True)
+        for x, y in zip(ma, mb, strict=True)
     )
 
 

@@ -61,3 +61,24 @@ def test_cut_or_foreign_files_are_left_to_mcap(log: Path, tmp_path: Path) -> Non
     assert _metadata_by_index(junk) is None
     with pytest.raises(Exception):  # noqa: B017  # mcap's own error for a broken file
         read_metadata(junk)
+
+
+def test_git_revision_is_the_checkout_s() -> None:
+    import shutil
+    import subprocess
+
+    from rig.dryrun import _git_revision
+
+    root = Path(__file__).resolve().parent.parent
+    if shutil.which("git") is None or not (root / ".git").exists():
+        pytest.skip("not a git checkout")
+    rev = subprocess.run(
+        ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True
+    ).stdout.strip()
+    dirty = subprocess.run(
+        ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
+    assert _git_revision() == rev + ("+dirty" if dirty else "")
