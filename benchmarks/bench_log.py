@@ -129,7 +129,6 @@ def run(duration_s: float = 10.0) -> list[str]:
         got[enc] = time.perf_counter() - t
     lines.append(
         f"report's reading of the log (load_run): JSON {got['json']:5.2f} s, CDR"
-        f" {got['cdr']:5.2f} s  (CDR/JSON {got['cdr'] / got['json']:4.2f}; a CDR log is read"
-        " message by message: rig.logcolumns takes JSON only so far)"
+        f" {got['cdr']:5.2f} s  (CDR/JSON {got['cdr'] / got['json']:4.2f})"
     )
     return lines

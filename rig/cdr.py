@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import operator
 import re
 import struct
 from collections.abc import Callable, Iterable, Sequence
@@ -77,6 +78,7 @@ class Layout:
     order: tuple[str, ...]  # the dataclass's field names, in its order
     _pack: Callable[[Sequence[Any]], bytes]
     _unpack: struct.Struct
+    _fast_json: Callable[[Any], dict[str, Any] | None] | None = None
 
     def encode(self, values: Sequence[Any]) -> bytes:
         """The payload of one message given its field values in the dataclass's order."""
@@ -110,9 +112,17 @@ class Layout:
                 i += 1
         if self.string is not None:
             out[self.string] = _string_at(self, payload, self.tail_at)
+            self._remember(bytes(payload[self.tail_at :]), out[self.string])
         elif n != self.prefix:
             raise CdrError(f"{self.schema_name}: {n - self.prefix} bytes after the last field")
         return out
+
+    def _remember(self, tail: bytes, text: str) -> None:
+        """Let the fast reader know a string's tail (length word and text) once it decoded."""
+        fast = self._fast_json
+        store = getattr(fast, "__globals__", {}).get("remember") if fast is not None else None
+        if store is not None and len(store) < 256:
+            store[tail] = text
 
     def decode(self, payload: bytes | memoryview) -> Any:
         """The message (an instance of :attr:`cls`) of one payload."""
@@ -122,12 +132,16 @@ class Layout:
     def json_like(self, payload: bytes | memoryview) -> dict[str, Any]:
         """What the JSON payload of the same message decodes to (``msgspec.json.decode``):
         lists for tuples, None for a non-finite float."""
+        if self._fast_json is not None:
+            got = self._fast_json(payload)
+            if got is not None:
+                return got
         return {name: _json_value(v) for name, v in self.values(payload).items()}
 
     def encode_columns(self, columns: dict[str, Any], n: int) -> tuple[bytes, Any, Any]:
         """``n`` payloads, from one column per field (an array of n values, or n rows of a
-        tuple's values; a string column may be a sequence of str): (one buffer of them all,
-        each one's start, each one's length)."""
+        tuple's values, or one value for all; a string column a sequence of str, or one str):
+        (one buffer of them all, each one's start, each one's length)."""
         if n == 0:
             return b"", np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
         rec = np.zeros(n, dtype=self.dtype)
@@ -135,7 +149,7 @@ class Layout:
         for f in self.fields:
             col = np.asarray(columns[f.name])
             want = (n, f.count) if f.count else (n,)
-            if col.shape != want:
+            if col.shape != want and col.shape != want[1:]:
                 raise ValueError(f"{self.schema_name}.{f.name}: shape {col.shape}, expected {want}")
             rec[f.name] = col
         fixed = rec.view(np.uint8).reshape(n, self.prefix)
@@ -143,8 +157,13 @@ class Layout:
             lengths = np.full(n, self.prefix, dtype=np.int64)
             return fixed.tobytes(), np.arange(n, dtype=np.int64) * self.prefix, lengths
         texts = columns[self.string]
-        values, codes = np.unique(np.asarray(texts, dtype=object).astype(str), return_inverse=True)
-        tails = [_tail(self, str(v)) for v in values.tolist()]
+        if isinstance(texts, str):
+            texts = [texts] * n
+        if len(texts) != n:
+            raise ValueError(f"{self.schema_name}.{self.string}: {len(texts)} texts for {n}")
+        index = {t: i for i, t in enumerate(dict.fromkeys(texts))}  # the distinct texts
+        codes = np.fromiter(map(index.__getitem__, texts), dtype=np.int64, count=n)
+        tails = [_tail(self, v) for v in index]
         width = self.prefix + max(len(t) for t in tails)
         rows = np.zeros((n, width), dtype=np.uint8)
         rows[:, : self.prefix] = fixed
@@ -320,6 +339,7 @@ def layout(cls: type[Any], package: str = "flowrig") -> Layout:
     codes = "".join((str(f.count) if f.count else "") + _STRUCT[f.kind] for f in by_size)
     fixed_struct = struct.Struct("<" + codes)
     pack = _packer(cls.__name__, order, by_size, string, fixed_struct, prefix, tail_at)
+    fast = _json_reader(by_size, string, fixed_struct, prefix, tail_at)
     return Layout(
         cls=cls,
         schema_name=f"{package}/msg/{cls.__name__}",
@@ -332,7 +352,55 @@ def layout(cls: type[Any], package: str = "flowrig") -> Layout:
         order=order,
         _pack=pack,
         _unpack=fixed_struct,
+        _fast_json=fast,
     )
+
+
+def _json_reader(
+    fields: list[_Field], string: str | None, fixed: struct.Struct, prefix: int, tail_at: int
+) -> Callable[[Any], dict[str, Any] | None]:
+    """:meth:`Layout.json_like` for the usual payload, built once: one unpack and a dict
+    display; None (the general path decides) for anything else: a payload of another size or
+    header, a non-finite float, a string not seen before."""
+    items, floats, i = [], [], 0
+    for f in fields:
+        idx = list(range(i, i + (f.count or 1)))
+        i += len(idx)
+        if f.kind == "f8":
+            floats += idx
+        items.append(
+            f"{f.name!r}: [{', '.join(f'v[{k}]' for k in idx)}]"
+            if f.count
+            else f"{f.name!r}: v[{idx[0]}]"
+        )
+    env: dict[str, Any] = {
+        "unpack": fixed.unpack_from,
+        "H": HEADER,
+        "finite": math.isfinite,
+        "pick": operator.itemgetter(*floats) if len(floats) > 1 else None,
+    }
+    check = (
+        "    if not all(map(finite, pick(v))):\n        return None\n"
+        if len(floats) > 1
+        else (f"    if not finite(v[{floats[0]}]):\n        return None\n" if floats else "")
+    )
+    if string is None:
+        head = f"    if len(p) != {prefix} or p[:4] != H:\n        return None\n"
+        tail = ""
+    else:
+        texts: dict[bytes, str] = {}
+        env["texts"] = texts.get
+        head = f"    if len(p) < {tail_at + 5} or p[:4] != H:\n        return None\n"
+        tail = f"    s = texts(bytes(p[{tail_at}:]))\n    if s is None:\n        return None\n"
+        items.append(f"{string!r}: s")
+        env["remember"] = texts
+    src = (
+        "def j(p):\n" + head + "    v = unpack(p, 4)\n" + check + tail
+        + "    return {" + ", ".join(items) + "}\n"
+    )  # fmt: skip
+    exec(src, env)  # our own source, from the layout's fields
+    fn: Callable[[Any], dict[str, Any] | None] = env["j"]
+    return fn
 
 
 def _packer(
@@ -344,23 +412,35 @@ def _packer(
     prefix: int,
     tail_at: int,
 ) -> Callable[[Sequence[Any]], bytes]:
-    """A function of the values in dataclass order, built once: one ``struct.pack`` call with
-    the tuples spread in place (about a microsecond), and the string's tail."""
+    """A function of the values in dataclass order, built once: one ``struct.pack`` call (the
+    header its first field, the tuples spread in place), and the string's tail, built once per
+    distinct text (a mode, a status) and then looked up."""
     at = {name: i for i, name in enumerate(order)}
     args = ", ".join(f"*v[{at[f.name]}]" if f.count else f"v[{at[f.name]}]" for f in fields)
-    env: dict[str, Any] = {"pack": fixed.pack, "H": HEADER, "u32": _U32.pack}
+    with_header = struct.Struct("<4s" + fixed.format[1:])
+    env: dict[str, Any] = {"pack": with_header.pack, "H": HEADER}
     if string is None:
-        src = f"def p(v):\n    return H + pack({args})\n"
+        src = f"def p(v):\n    return pack(H, {args})\n"
     else:
         pad = b"\x00" * (tail_at - prefix)
-        env["PAD"] = pad
-        env["err"] = ValueError(f"{owner}.{string}: a NUL in the text")
+        tails: dict[str, bytes] = {}
+
+        def tail(text: str) -> bytes:
+            if not isinstance(text, str):
+                raise TypeError(f"{owner}.{string}: {type(text).__name__}, not str")
+            raw = text.encode()
+            if b"\x00" in raw:
+                raise ValueError(f"{owner}.{string}: a NUL in {text!r}")
+            t = pad + _U32.pack(len(raw) + 1) + raw + b"\x00"
+            if len(tails) < 256:  # a few distinct texts; not a cache of every name
+                tails[text] = t
+            return t
+
+        env["get"], env["tail"] = tails.get, tail
         src = (
             "def p(v):\n"
-            f"    s = v[{at[string]}].encode()\n"
-            "    if b'\\x00' in s:\n"
-            "        raise err\n"
-            f"    return H + pack({args}) + PAD + u32(len(s) + 1) + s + b'\\x00'\n"
+            f"    s = v[{at[string]}]\n"
+            f"    return pack(H, {args}) + (get(s) or tail(s))\n"
         )
     exec(src, env)  # our own source, from the dataclass's fields
     fn: Callable[[Sequence[Any]], bytes] = env["p"]

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import gc
 import math
-from itertools import accumulate, islice, repeat
+from itertools import accumulate, repeat
 from pathlib import Path
 from typing import Any
 
@@ -137,12 +137,21 @@ def _encode_all(encoding: str, cls: type[Any], columns: list[Any]) -> list[bytes
         return encode_many(map(_wire_class(cls), *columns))
     # CDR: the whole topic from columns at once (rig.cdr), then cut into payloads
     n = min(len(c) for c in columns if not isinstance(c, repeat))
+    # a repeat()'s value is given once: encode_columns broadcasts it
     cols = {
-        name: list(islice(c, n)) if isinstance(c, repeat) else c
+        name: next(c) if isinstance(c, repeat) else c
         for name, c in zip(lay.order, columns, strict=True)
     }
     buf, _starts, lengths = lay.encode_columns(cols, n)
     return _Joined(buf, lengths)
+
+
+def _same(a: Any) -> Any:
+    return a
+
+
+def _tolist(a: Any) -> Any:
+    return a.tolist()
 
 
 def _rows(a: Any) -> list[Any]:
@@ -176,15 +185,17 @@ def build_messages(
     out, imu = run.out[lo:hi], run.imu[lo:hi]
     m = hi - lo
     t_ns = run.t_ns[lo:hi]
-    t_s = run.t_s[lo:hi].tolist()
-    seq = list(range(lo + 1, hi + 1))
+    cdr = cfg.log.encoding == "cdr"
+    # Arrays for CDR (rig.cdr encodes columns), Python values for JSON
+    py = _same if cdr else _tolist
+    t_s = py(run.t_s[lo:hi])
+    seq = py(np.arange(lo + 1, hi + 1, dtype=np.int64))
     tick_key = (np.arange(lo, hi, dtype=np.int64) + 1) * SLOTS
     got = {topic: _Out() for topic, _cls in _KINDS}
     seg = run.segment[lo:hi]
     cps = np.array(run.cps)
 
-    cdr = cfg.log.encoding == "cdr"
-    rows = np.ascontiguousarray if cdr else _rows  # CDR takes arrays
+    rows = np.ascontiguousarray if cdr else _rows
     # The logged IMU fields: arrays for CDR, else the values the reference decodes
     col = imu.column if cdr else imu.values
 
@@ -237,8 +248,8 @@ def build_messages(
                     run.q_d[lo:hi],
                     vec(cc.OUT_E_R),
                     vec(cc.OUT_E_OMEGA),
-                    out[:, cc.OUT_PSI].tolist(),
-                    (out[:, cc.OUT_THETA] * _RAD_TO_DEG).tolist(),
+                    py(out[:, cc.OUT_PSI]),
+                    py(out[:, cc.OUT_THETA] * _RAD_TO_DEG),
                     run.modes[lo:hi],
                 ],
             ),
@@ -271,11 +282,11 @@ def build_messages(
                     vec(cc.OUT_V_APPLIED),
                     vec(cc.OUT_DELTA),
                     vec(cc.OUT_U),
-                    out[:, cc.OUT_LEMMA1].tolist(),
-                    out[:, cc.OUT_PROP2].tolist(),
+                    py(out[:, cc.OUT_LEMMA1]),
+                    py(out[:, cc.OUT_PROP2]),
                     vec(cc.OUT_M_FF),
                     [seg_mode[i] for i in seg.tolist()],
-                    (out[:, cc.OUT_USE_FF] != 0.0).tolist(),
+                    py(out[:, cc.OUT_USE_FF] != 0.0),
                     rows(run.cmd[lo:hi]),
                     repeat(0.0, m),  # IMU sample to command: no time passes in a re-run
                 ],
@@ -299,8 +310,8 @@ def build_messages(
                     vec(cc.OUT_WIND),
                     vec(cc.OUT_STD),
                     status,
-                    out[:, cc.OUT_N_USED].astype(np.int64).tolist(),
-                    out[:, cc.OUT_N_REJECTED].astype(np.int64).tolist(),
+                    py(out[:, cc.OUT_N_USED].astype(np.int64)),
+                    py(out[:, cc.OUT_N_REJECTED].astype(np.int64)),
                     repeat(_NAN3, m),
                 ],
             ),
@@ -389,33 +400,40 @@ def _unpack(view: memoryview) -> _Packed | None:
     return got if pos == len(view) else None
 
 
+def _pick(topic: Any, name: str, sel: Any, cdr: bool) -> Any:
+    """Field ``name`` of a topic's messages ``sel``, as the new log takes it: an array of a
+    CDR topic's column (its Python values for a JSON log), else the records' values, a None
+    (a logged NaN, as the reference's _f reads it) as NaN."""
+    if topic.cols is not None:
+        v = topic.cols[name][sel]
+        return v if cdr else v.tolist()
+    recs = topic.recs
+    nan = math.nan
+    return [nan if x is None else x for x in (getattr(recs[i], name) for i in sel.tolist())]
+
+
 def _probes(run: KernelRun, cfg: RigConfig, dst: _Out, lo: int, hi: int) -> None:
     """The new probe samples of ticks lo to hi - 1 (Loop.put_tick's ProbeMsg)."""
     assert run.cols is not None
-    recs = run.cols["probes"].recs
+    topic = run.cols["probes"]
     mine = (run.probe_row >= lo) & (run.probe_row < hi)
     sel_a, row_a, t_s_a = run.probe_sel[mine], run.probe_row[mine], run.probe_t_s[mine]
-    sel = sel_a.tolist()
-    if not sel:
+    if not sel_a.size:
         return
-    kept = [recs[i] for i in sel]
+    cdr = cfg.log.encoding == "cdr"
     names = [p.name for p in cfg.probe]
-    probe = [r.probe for r in kept]
-    dp = [
-        math.nan if r.differential_pressure_Pa is None else r.differential_pressure_Pa for r in kept
-    ]
-    temp = [math.nan if r.temperature_K is None else r.temperature_K for r in kept]
+    probe = np.asarray(_pick(topic, "probe", sel_a, cdr), dtype=np.int64).tolist()
     dst.add(
         _encode_all(
             cfg.log.encoding,
             ProbeMsg,
             [
-                t_s_a.tolist(),
-                [r.seq for r in kept],
+                t_s_a if cdr else t_s_a.tolist(),
+                _pick(topic, "seq", sel_a, cdr),
                 probe,
                 [names[i] for i in probe],
-                dp,
-                temp,
+                _pick(topic, "differential_pressure_Pa", sel_a, cdr),
+                _pick(topic, "temperature_K", sel_a, cdr),
             ],
         ),
         run.cols["probes"].t_ns[sel_a],
@@ -429,9 +447,9 @@ def _escs(run: KernelRun, cfg: RigConfig, dst: _Out, lo: int, hi: int) -> None:
     and the Loop's filter), in ESC order (Loop.put_tick's EscMsg)."""
     assert run.cols is not None
     topic = run.cols["esc"]
-    if not topic.recs:
+    if not len(topic):
         return
-    index = np.array([r.index for r in topic.recs], dtype=np.int64)
+    index = np.asarray(topic.column("index"), dtype=np.int64).reshape(-1)
     e_row = np.where(topic.tick >= 0, run.row[np.maximum(topic.tick, 0)], -1)
     if run.esc_sel is None:  # the whole log's, once
         run.esc_sel = new_per_tick(e_row, index, topic.t_ns, 4)
@@ -440,24 +458,20 @@ def _escs(run: KernelRun, cfg: RigConfig, dst: _Out, lo: int, hi: int) -> None:
     t = topic.t_ns
     if sel.size == 0:
         return
-    kept = [topic.recs[i] for i in sel.tolist()]
-    nan = math.nan
-
-    def f(x: Any) -> float:
-        return nan if x is None else x  # typed float already; None is a logged NaN
-
+    cdr = cfg.log.encoding == "cdr"
+    t_s = (t[sel] - run.t0) * 1e-9
     dst.add(
         _encode_all(
             cfg.log.encoding,
             EscMsg,
             [
-                ((t[sel] - run.t0) * 1e-9).tolist(),
-                [r.index for r in kept],
-                [f(r.rpm) for r in kept],
-                [f(r.voltage_V) for r in kept],
-                [f(r.current_A) for r in kept],
-                [f(r.temperature_K) for r in kept],
-                [r.error_count for r in kept],
+                t_s if cdr else t_s.tolist(),
+                _pick(topic, "index", sel, cdr),
+                _pick(topic, "rpm", sel, cdr),
+                _pick(topic, "voltage_V", sel, cdr),
+                _pick(topic, "current_A", sel, cdr),
+                _pick(topic, "temperature_K", sel, cdr),
+                _pick(topic, "error_count", sel, cdr),
             ],
         ),
         t[sel],

@@ -86,12 +86,13 @@ def test_json_like_is_what_the_json_payload_decodes_to(msg: Any) -> None:
 
     lay = LAYOUTS[type(msg)]
     want = msgspec.json.decode(encode(msg))
-    got = lay.json_like(lay.encode_msg(msg))
-    assert list(got) != [] and set(got) == set(want)
-    for k, v in want.items():
-        assert _same(got[k], v) or (
-            isinstance(v, float) and isinstance(got[k], float) and got[k] == pytest.approx(v)
-        ), k
+    payload = lay.encode_msg(msg)
+    # twice: the second time a string's text is known (the fast reader's path)
+    for got in (lay.json_like(payload), lay.json_like(payload)):
+        assert list(got) != [] and set(got) == set(want)
+        for k, v in want.items():
+            assert _same(got[k], v), k
+            assert type(got[k]) is type(v), k
 
 
 @SETTINGS
