@@ -228,12 +228,12 @@ class LogConfig:
         },
     )
     encoding: str = field(
-        default="json",
+        default="cdr",
         metadata={
             "unit": "",
             "doc": "payloads of the high-rate topics (imu, state, control, wind, probes, esc,"
-            " loop): json, or cdr (ROS 2's binary encoding, ros2msg schemas: a third of the"
-            " size, read and written in a fraction of the time; Foxglove reads both)",
+            " loop): cdr (ROS 2's binary encoding, ros2msg schemas: 0.37x the bytes of JSON,"
+            " written and read in a fraction of the time), or json; Foxglove reads both",
             "choices": ("json", "cdr"),
         },
     )

@@ -1,6 +1,6 @@
-"""MCAP recorder: every message on its own channel, JSON-encoded with a JSON Schema, or (with
-``encoding="cdr"``, ``log.encoding``) the high-rate topics CDR-encoded with ros2msg schemas
-(rig.cdr).
+"""MCAP recorder: every message on its own channel, JSON-encoded with a JSON Schema; with
+``encoding="cdr"`` (``log.encoding``, the default of a run) the high-rate topics CDR-encoded
+with ros2msg schemas instead (rig.cdr).
 
 The resolved configuration, versions and plant parameters go into the file's metadata and
 ``rig.toml`` (when there is one) as an attachment. Chunks are zstd-compressed and kept small so

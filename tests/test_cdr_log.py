@@ -29,8 +29,8 @@ from rig.scenario import scenario_from_dict
 _CDR_TOPICS = {"imu", "state", "control", "wind", "probes", "esc", "loop"}
 
 
-def _cdr(cfg: RigConfig) -> RigConfig:
-    return replace(cfg, log=replace(cfg.log, encoding="cdr"))
+def _encoded(cfg: RigConfig, encoding: str) -> RigConfig:
+    return replace(cfg, log=replace(cfg.log, encoding=encoding))
 
 
 @pytest.fixture(scope="module")
@@ -41,9 +41,9 @@ def pair(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     sc = scenario_from_dict(spec, RigConfig())
     d = tmp_path_factory.mktemp("cdrlog")
     json_log, cdr_log = d / "json.mcap", d / "cdr.mcap"
-    asyncio.run(run_lockstep(sc.config, sc.duration_s, json_log, scenario=sc))
-    sc2 = replace(sc, config=_cdr(sc.config))
-    asyncio.run(run_lockstep(sc2.config, sc2.duration_s, cdr_log, scenario=sc2))
+    for enc, log in (("json", json_log), ("cdr", cdr_log)):
+        sc2 = replace(sc, config=_encoded(sc.config, enc))
+        asyncio.run(run_lockstep(sc2.config, sc2.duration_s, log, scenario=sc2))
     return json_log, cdr_log
 
 
@@ -131,7 +131,8 @@ async def test_rerun_of_a_cdr_log_and_a_cdr_rerun_log(
     assert ra == raw(tmp_path / "a2.mcap")
     assert {t for t, _q, _lt, _d, enc in ra if enc == "cdr"} == _CDR_TOPICS
     # A JSON log re-run with a configuration that logs CDR: both writers, byte for byte.
-    cdr_toml = variant_config(tmp_path, "cdr", ('encoding = "json"', 'encoding = "cdr"'))
+    assert RigConfig().log.encoding == "cdr"
+    cdr_toml = variant_config(tmp_path, "cdr")  # the shipped rig.toml logs CDR
     b = await rerun(json_log, tmp_path / "b.mcap", config=cdr_toml)
     c = await rerun(json_log, tmp_path / "c.mcap", config=cdr_toml, compiled=False)
     assert (b.engine, c.engine) == ("compiled", "python")

@@ -31,18 +31,24 @@ def test_the_compiled_array_is_the_joined_one(blob: bytes, cuts: list[tuple[int,
     assert got.tobytes() == _join_py(data, memoryview(blob), starts, ends)
 
 
-async def test_read_columns_gives_the_same_records_either_way(tmp_path: Path) -> None:
+@pytest.mark.parametrize("encoding", ["json", "cdr"])
+async def test_read_columns_gives_the_same_records_either_way(
+    tmp_path: Path, encoding: str
+) -> None:
+    from dataclasses import replace
+
     from rig.replay import _LOG_DECODERS
 
     log = tmp_path / "run.mcap"
-    await run_lockstep(RigConfig(), 0.5, log)
+    cfg = RigConfig()
+    await run_lockstep(replace(cfg, log=replace(cfg.log, encoding=encoding)), 0.5, log)
     topics = ("imu", "probes", "esc", "calibration", "events")
     a = read_columns(log, topics, _LOG_DECODERS)
     b = read_columns(log, topics, _LOG_DECODERS, compiled=True)
     assert a is not None and b is not None
 
     def rows(cols: dict[str, Any]) -> dict[str, Any]:
-        return {t: (c.tick.tolist(), c.t_ns.tolist(), c.recs) for t, c in cols.items()}
+        return {t: (c.tick.tolist(), c.t_ns.tolist(), list(c.recs)) for t, c in cols.items()}
 
     assert rows(a) == rows(b)
     assert len(a["imu"].recs) > 600 and len(a["probes"].recs) > 100

@@ -20,10 +20,12 @@ from mcap.records import Chunk
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from rig.cdr import LAYOUTS
 from rig.config import RigConfig
 from rig.dryrun import run_lockstep
 from rig.logio import LogError, is_complete, iter_messages, read_metadata
 from rig.logtools import cmd_log_info, cmd_log_recover, log_info, recover
+from rig.messages import StateMsg
 from rig.recorder import FRAME_TRANSFORM_SCHEMA, TF_SCHEMA_NAME
 
 WRITER = """
@@ -64,7 +66,10 @@ async def test_info_of_a_dry_run_log_with_frame_transforms(tmp_path: Path) -> No
     assert RigConfig().log.tf_rate_hz == 100.0
     assert ch["/tf"]["messages"] == (s.ticks + warm) // 8
     assert ch["/tf"]["sequence_gaps"] == 0 and ch["/tf"]["period_s"] == pytest.approx(0.01)
-    assert ch["/tf"]["schema"] == TF_SCHEMA_NAME and ch["state"]["schema"] == "flowrig.StateMsg"
+    assert (
+        ch["/tf"]["schema"] == TF_SCHEMA_NAME
+        and ch["state"]["schema"] == LAYOUTS[StateMsg].schema_name
+    )
     assert info["messages"] == sum(c["messages"] for c in info["channels"])
     assert info["duration_s"] == pytest.approx((info["end_ns"] - info["start_ns"]) * 1e-9)
     # The transforms follow the states, stamped with their log time, in Foxglove's schema.

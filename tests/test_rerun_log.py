@@ -140,6 +140,26 @@ async def test_commands_mid_run_and_calibration(commanded: Path, tmp_path: Path)
     assert any(m[0] == "calibration" for m in msgs)
 
 
+def _encoding(log: Path) -> str:
+    """The payload encoding of the high-rate topics of ``log`` (its log.encoding)."""
+    from rig.replay import logged_config
+
+    return logged_config(log).log.encoding
+
+
+def _decoded(topic: str, data: bytes) -> Any:
+    """A payload of ``topic`` as JSON values, whether it is JSON or CDR."""
+    import json
+
+    from rig.cdr import LAYOUTS
+    from rig.messages import MESSAGE_TYPES
+
+    if data[:1] == b"{":
+        return json.loads(data)
+    cls = next(c for c in MESSAGE_TYPES if topic == c.TOPIC)
+    return LAYOUTS[cls].json_like(data)
+
+
 def _with_gyro_bias(src: Path, dst: Path, bias: list[float]) -> None:
     """A copy of ``src`` (written by the recorder) whose calibrations carry ``bias``."""
     import json
@@ -153,7 +173,7 @@ def _with_gyro_bias(src: Path, dst: Path, bias: list[float]) -> None:
     with src.open("rb") as fi:
         reader = make_reader(fi)
         meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-        rec = Recorder(dst, chunk_size=65536, metadata=meta)
+        rec = Recorder(dst, chunk_size=65536, metadata=meta, encoding=_encoding(src))
         for _schema, channel, msg in reader.iter_messages(log_time_order=False):
             data = msg.data
             if channel.topic == "calibration":
@@ -183,7 +203,6 @@ def _with_probes_at_the_end(src: Path, dst: Path, *, before_the_last_wind: bool)
     """A copy of ``src`` with a sample of each probe after the last tick's messages (as a
     real-time run logs those it received after its last tick), or in the last tick, before
     its wind estimate (as that tick would have logged them)."""
-    import json
 
     from mcap.reader import make_reader
 
@@ -199,15 +218,15 @@ def _with_probes_at_the_end(src: Path, dst: Path, *, before_the_last_wind: bool)
     last_probe = {}
     for topic, data, _t in msgs:
         if topic == "probes":
-            d = json.loads(data)
+            d = _decoded(topic, data)
             last_probe[d["probe"]] = d
     t_end = msgs[-1][2]
+    rec = Recorder(dst, chunk_size=65536, metadata=meta, encoding=_encoding(src))
     extra = []
     for d in last_probe.values():  # a strong gust on every probe, with new sequence numbers
         d = d | {"seq": d["seq"] + 1, "t_s": d["t_s"] + 1e-4, "differential_pressure_Pa": 40.0}
-        extra.append(("probes", json.dumps(d).encode(), t_end))
+        extra.append(("probes", rec.encode(ProbeMsg(**d)), t_end))
     at = last_wind if before_the_last_wind else len(msgs)
-    rec = Recorder(dst, chunk_size=65536, metadata=meta)
     for topic, data, t in [*msgs[:at], *extra, *msgs[at:]]:
         if topic == TF_TOPIC:
             rec.write_transform(data, t)
@@ -305,7 +324,5 @@ async def test_a_realtime_log(
     got = await rerun(realtime_log, tmp_path / "new.mcap")
     assert (ref.engine, got.engine) == ("python", "compiled") and got.ticks > 1000
     msgs = _same_log(tmp_path / "ref.mcap", tmp_path / "new.mcap")
-    import json
-
-    periods = {json.loads(m[4])["period_jitter_ms"] for m in msgs if m[0] == "loop"}
+    periods = {_decoded("loop", m[4])["period_jitter_ms"] for m in msgs if m[0] == "loop"}
     assert len(periods) > 1  # uneven periods: the statistics windows are tested
