@@ -58,6 +58,16 @@ def _cdr_encoder(cls: type[Any], values: tuple[Any, ...]) -> Callable[[], bytes]
     return lambda: enc(values)
 
 
+def _each(logs: dict[str, tuple[Path, float]], fn: Callable[[Path], object]) -> dict[str, float]:
+    """The wall time of ``fn`` on each log, by encoding."""
+    walls = {}
+    for enc, (log, _w) in logs.items():
+        t = time.perf_counter()
+        fn(log)
+        walls[enc] = time.perf_counter() - t
+    return walls
+
+
 def _ratio(a: float, b: float) -> str:
     return f"{a / b:5.2f}x" if b > 0 else "  inf"
 
@@ -110,23 +120,17 @@ def run(duration_s: float = 10.0) -> list[str]:
             f"decode all {len(lengths)} {topic} messages: JSON {dj * 1e3:7.2f} ms,"
             f" CDR columns {dc * 1e3:7.2f} ms  (JSON/CDR {_ratio(dj, dc)})"
         )
-    # Every message, as rig.logio.iter_messages yields them (CDR decoded to JSON values).
-    walls: dict[str, float] = {}
-    for enc, (log, _w) in logs.items():
-        t = time.perf_counter()
-        n = sum(1 for _ in iter_messages(log))
-        walls[enc] = time.perf_counter() - t
+    # Every message, as rig.logio.iter_messages yields them (CDR decoded to JSON values), and
+    # the report's reading of the log.
+    from rig.report import load_run
+
+    walls = _each(logs, lambda log: sum(1 for _ in iter_messages(log)))
+    n = sum(1 for _ in iter_messages(jl))
     lines.append(
         f"iter_messages over all {n} messages: JSON {walls['json']:5.2f} s, CDR"
         f" {walls['cdr']:5.2f} s  (CDR/JSON {walls['cdr'] / walls['json']:4.2f})"
     )
-    from rig.report import load_run
-
-    got: dict[str, Any] = {}
-    for enc, (log, _w) in logs.items():
-        t = time.perf_counter()
-        load_run(log)
-        got[enc] = time.perf_counter() - t
+    got = _each(logs, load_run)
     lines.append(
         f"report's reading of the log (load_run): JSON {got['json']:5.2f} s, CDR"
         f" {got['cdr']:5.2f} s  (CDR/JSON {got['cdr'] / got['json']:4.2f})"
