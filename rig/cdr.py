@@ -28,7 +28,7 @@ import math
 import operator
 import re
 import struct
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, get_args, get_origin, get_type_hints
 
@@ -78,7 +78,8 @@ class Layout:
     order: tuple[str, ...]  # the dataclass's field names, in its order
     _pack: Callable[[Sequence[Any]], bytes]
     _unpack: struct.Struct
-    _fast_json: Callable[[Any], dict[str, Any] | None] | None = None
+    _fast_json: Callable[[Any], dict[str, Any] | None]
+    _texts: dict[bytes, str]  # string tails (length word and text) decoded so far
 
     def encode(self, values: Sequence[Any]) -> bytes:
         """The payload of one message given its field values in the dataclass's order."""
@@ -112,17 +113,11 @@ class Layout:
                 i += 1
         if self.string is not None:
             out[self.string] = _string_at(self, payload, self.tail_at)
-            self._remember(bytes(payload[self.tail_at :]), out[self.string])
+            if len(self._texts) < 256:  # the fast reader takes this text from now on
+                self._texts[bytes(payload[self.tail_at :])] = out[self.string]
         elif n != self.prefix:
             raise CdrError(f"{self.schema_name}: {n - self.prefix} bytes after the last field")
         return out
-
-    def _remember(self, tail: bytes, text: str) -> None:
-        """Let the fast reader know a string's tail (length word and text) once it decoded."""
-        fast = self._fast_json
-        store = getattr(fast, "__globals__", {}).get("remember") if fast is not None else None
-        if store is not None and len(store) < 256:
-            store[tail] = text
 
     def decode(self, payload: bytes | memoryview) -> Any:
         """The message (an instance of :attr:`cls`) of one payload."""
@@ -132,10 +127,9 @@ class Layout:
     def json_like(self, payload: bytes | memoryview) -> dict[str, Any]:
         """What the JSON payload of the same message decodes to (``msgspec.json.decode``):
         lists for tuples, None for a non-finite float."""
-        if self._fast_json is not None:
-            got = self._fast_json(payload)
-            if got is not None:
-                return got
+        got = self._fast_json(payload)
+        if got is not None:
+            return got
         return {name: _json_value(v) for name, v in self.values(payload).items()}
 
     def encode_columns(self, columns: dict[str, Any], n: int) -> tuple[bytes, Any, Any]:
@@ -163,7 +157,8 @@ class Layout:
             raise ValueError(f"{self.schema_name}.{self.string}: {len(texts)} texts for {n}")
         index = {t: i for i, t in enumerate(dict.fromkeys(texts))}  # the distinct texts
         codes = np.fromiter(map(index.__getitem__, texts), dtype=np.int64, count=n)
-        tails = [_tail(self, v) for v in index]
+        pad = self.tail_at - self.prefix
+        tails = [_string_tail(f"{self.schema_name}.{self.string}", pad, v) for v in index]
         width = self.prefix + max(len(t) for t in tails)
         rows = np.zeros((n, width), dtype=np.uint8)
         rows[:, : self.prefix] = fixed
@@ -252,11 +247,14 @@ def _json_value(v: Any) -> Any:
     return v
 
 
-def _tail(layout: Layout, text: str) -> bytes:
+def _string_tail(where: str, pad: int, text: str) -> bytes:
+    """A string field's bytes after the fixed part: ``pad`` zeros, the length word (with the
+    NUL), the UTF-8 text and the NUL."""
+    if not isinstance(text, str):
+        raise TypeError(f"{where}: {type(text).__name__}, not str")
     raw = text.encode()
     if b"\x00" in raw:
-        raise ValueError(f"{layout.schema_name}.{layout.string}: a NUL in {text!r}")
-    pad = layout.tail_at - layout.prefix
+        raise ValueError(f"{where}: a NUL in {text!r}")
     return b"\x00" * pad + _U32.pack(len(raw) + 1) + raw + b"\x00"
 
 
@@ -339,7 +337,8 @@ def layout(cls: type[Any], package: str = "flowrig") -> Layout:
     codes = "".join((str(f.count) if f.count else "") + _STRUCT[f.kind] for f in by_size)
     fixed_struct = struct.Struct("<" + codes)
     pack = _packer(cls.__name__, order, by_size, string, fixed_struct, prefix, tail_at)
-    fast = _json_reader(by_size, string, fixed_struct, prefix, tail_at)
+    texts: dict[bytes, str] = {}
+    fast = _json_reader(by_size, string, fixed_struct, prefix, tail_at, texts)
     return Layout(
         cls=cls,
         schema_name=f"{package}/msg/{cls.__name__}",
@@ -353,15 +352,22 @@ def layout(cls: type[Any], package: str = "flowrig") -> Layout:
         _pack=pack,
         _unpack=fixed_struct,
         _fast_json=fast,
+        _texts=texts,
     )
 
 
 def _json_reader(
-    fields: list[_Field], string: str | None, fixed: struct.Struct, prefix: int, tail_at: int
+    fields: list[_Field],
+    string: str | None,
+    fixed: struct.Struct,
+    prefix: int,
+    tail_at: int,
+    texts: dict[bytes, str],
 ) -> Callable[[Any], dict[str, Any] | None]:
     """:meth:`Layout.json_like` for the usual payload, built once: one unpack and a dict
     display; None (the general path decides) for anything else: a payload of another size or
-    header, a non-finite float, a string not seen before."""
+    header, a non-finite float, a string whose tail is not in ``texts`` (those the general
+    path decoded)."""
     items, floats, i = [], [], 0
     for f in fields:
         idx = list(range(i, i + (f.count or 1)))
@@ -388,12 +394,10 @@ def _json_reader(
         head = f"    if len(p) != {prefix} or p[:4] != H:\n        return None\n"
         tail = ""
     else:
-        texts: dict[bytes, str] = {}
         env["texts"] = texts.get
         head = f"    if len(p) < {tail_at + 5} or p[:4] != H:\n        return None\n"
         tail = f"    s = texts(bytes(p[{tail_at}:]))\n    if s is None:\n        return None\n"
         items.append(f"{string!r}: s")
-        env["remember"] = texts
     src = (
         "def j(p):\n" + head + "    v = unpack(p, 4)\n" + check + tail
         + "    return {" + ", ".join(items) + "}\n"
@@ -422,16 +426,10 @@ def _packer(
     if string is None:
         src = f"def p(v):\n    return pack(H, {args})\n"
     else:
-        pad = b"\x00" * (tail_at - prefix)
         tails: dict[str, bytes] = {}
 
         def tail(text: str) -> bytes:
-            if not isinstance(text, str):
-                raise TypeError(f"{owner}.{string}: {type(text).__name__}, not str")
-            raw = text.encode()
-            if b"\x00" in raw:
-                raise ValueError(f"{owner}.{string}: a NUL in {text!r}")
-            t = pad + _U32.pack(len(raw) + 1) + raw + b"\x00"
+            t = _string_tail(f"{owner}.{string}", tail_at - prefix, text)
             if len(tails) < 256:  # a few distinct texts; not a cache of every name
                 tails[text] = t
             return t
@@ -462,13 +460,13 @@ LAYOUTS: dict[type[Any], Layout] = {c: layout(c) for c in CDR_CLASSES}
 BY_SCHEMA: dict[str, Layout] = {lay.schema_name: lay for lay in LAYOUTS.values()}
 
 
-def layout_of(cls: type[Any]) -> Layout | None:
-    return LAYOUTS.get(cls)
-
-
-def encode_many(cls: type[Any], rows: Iterable[Sequence[Any]]) -> list[bytes]:
-    """The payloads of messages given as rows of field values in the dataclass's order."""
-    return list(map(LAYOUTS[cls].encode, rows))
+def layout_for_schema(schema: tuple[str, str, bytes] | None) -> Layout | None:
+    """The layout whose ros2msg schema this is ((name, encoding, data) of an MCAP Schema
+    record): the same name and the same text; None for any other (another version's)."""
+    if schema is None or schema[1] != SCHEMA_ENCODING:
+        return None
+    lay = BY_SCHEMA.get(schema[0])
+    return lay if lay is not None and schema[2] == lay.schema_text.encode() else None
 
 
 __all__ = [
@@ -480,7 +478,6 @@ __all__ = [
     "SCHEMA_ENCODING",
     "CdrError",
     "Layout",
-    "encode_many",
     "layout",
-    "layout_of",
+    "layout_for_schema",
 ]

@@ -3,11 +3,11 @@
 Where every chunk of a log has its message indexes, the payloads of a topic are cut out of the
 decompressed chunks by those indexes and decoded a batch at a time, as one JSON array, by a
 msgspec decoder of typed records (the fields the caller needs, the others skipped). A CDR
-channel (``log.encoding = "cdr"``, rig.cdr) is decoded to numpy columns instead, and its
-records are named tuples of every field built from them (what a JSON decoder of the same
-fields gives, with NaN where JSON has null). A log this reader does not take (truncated, no
-indexes) gets None, and the caller reads it message by message
-(:func:`rig.logio.iter_messages`).
+channel (``log.encoding = "cdr"``, rig.cdr) is decoded to numpy columns instead
+(:meth:`_Topic.column`); its records, named tuples of the fields the caller's decoder names
+(what that decoder gives, with NaN where JSON has null), are built only if read. A log this
+reader does not take (truncated, no indexes) gets None, and the caller reads it message by
+message (:func:`rig.logio.iter_messages`).
 
 Moved here from rig/replay.py, so that ``rig report`` reads columns without importing the
 re-run's runtime, devices and simulator.
@@ -22,6 +22,7 @@ from itertools import repeat
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from rig.cdr import layout_for_schema
 from rig.logio import (
     _CHUNK,
     _MAGIC,
@@ -91,7 +92,7 @@ def _plan(path: Path) -> _Plan | None:
         elif op == _OP_CHANNEL:
             cid, sid, topic, encoding = _channel_record(buf, a)
             if encoding == "cdr":
-                lay = _layout(schemas.get(sid))
+                lay = layout_for_schema(schemas.get(sid))
                 if lay is None:
                     return None  # iter_messages says what it is
                 layouts[cid] = lay
@@ -109,15 +110,9 @@ def _plan(path: Path) -> _Plan | None:
     return buf, channels, chunks, layouts
 
 
-def _layout(schema: tuple[str, str, bytes] | None) -> Layout | None:
-    """The rig.cdr layout whose ros2msg schema this is (name, encoding, data); None for any
-    other."""
-    from rig.cdr import BY_SCHEMA, SCHEMA_ENCODING
-
-    if schema is None or schema[1] != SCHEMA_ENCODING:
-        return None
-    lay = BY_SCHEMA.get(schema[0])
-    return lay if lay is not None and schema[2] == lay.schema_text.encode() else None
+def tuples_of(rows: Any) -> list[tuple[Any, ...]]:
+    """An (n, k) array as n tuples of Python values (what a JSON decoder gives a tuple field)."""
+    return list(zip(*rows.T.tolist(), strict=True))
 
 
 def _fields_of(decoder: Any, lay: Layout) -> tuple[str, ...]:
@@ -140,7 +135,7 @@ def _rows_of(cols: dict[str, Any], fields: tuple[str, ...]) -> list[Any]:
         if isinstance(v, list):
             lists.append(v)
         elif v.ndim == 2:
-            lists.append(list(zip(*v.T.tolist(), strict=True)))
+            lists.append(tuples_of(v))
         else:
             lists.append(v.tolist())
     # tuple.__new__ of each, in C (namedtuple's _make is Python: 2 us a row here)
@@ -204,7 +199,7 @@ class _Topic:
     def tuples(self, name: str) -> list[Any]:
         """Field ``name`` of every message as a list of tuples (of a tuple field)."""
         if self.cols is not None:
-            return list(zip(*self.cols[name].T.tolist(), strict=True))
+            return tuples_of(self.cols[name])
         return [getattr(r, name) for r in self.recs]
 
 

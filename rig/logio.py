@@ -103,15 +103,10 @@ def payload_decoder(
     if message_encoding == "json":
         return msgspec.json.decode
     if message_encoding == "cdr":
-        from rig.cdr import BY_SCHEMA, SCHEMA_ENCODING, CdrError
+        from rig.cdr import CdrError, layout_for_schema
 
-        lay = BY_SCHEMA.get(schema[0]) if schema is not None else None
-        if (
-            lay is None
-            or schema is None
-            or schema[1] != SCHEMA_ENCODING
-            or schema[2] != lay.schema_text.encode()
-        ):
+        lay = layout_for_schema(schema)
+        if lay is None:
             name = "no schema" if schema is None else f"schema {schema[0]!r} ({schema[1]})"
             raise LogError(
                 f"channel {topic!r}: CDR with {name}, not a layout this flowrig writes"

@@ -50,6 +50,7 @@ from rig.logcolumns import (
     _plan,
     _Topic,
     read_columns,
+    tuples_of,
 )
 from rig.logio import (
     _CHUNK,
@@ -924,7 +925,7 @@ class _Ticks:
         if isinstance(v, list):
             return v
         if v.ndim == 2:
-            return list(zip(*v.T.tolist(), strict=True))
+            return tuples_of(v)
         out: list[Any] = v.tolist()
         return out
 

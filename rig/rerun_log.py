@@ -135,7 +135,7 @@ def _encode_all(encoding: str, cls: type[Any], columns: list[Any]) -> list[bytes
     lay = LAYOUTS.get(cls) if encoding == "cdr" else None
     if lay is None:
         return encode_many(map(_wire_class(cls), *columns))
-    # CDR: the whole topic from columns at once (rig.cdr), then cut into payloads
+    # CDR: the whole topic from columns at once (rig.cdr), its payloads in one buffer
     n = min(len(c) for c in columns if not isinstance(c, repeat))
     # a repeat()'s value is given once: encode_columns broadcasts it
     cols = {
@@ -152,11 +152,6 @@ def _same(a: Any) -> Any:
 
 def _tolist(a: Any) -> Any:
     return a.tolist()
-
-
-def _rows(a: Any) -> list[Any]:
-    rows: list[Any] = np.ascontiguousarray(a).tolist()
-    return rows
 
 
 # The topics built in a forked child while this process builds the others (about half the
@@ -195,13 +190,12 @@ def build_messages(
     seg = run.segment[lo:hi]
     cps = np.array(run.cps)
 
-    rows = np.ascontiguousarray if cdr else _rows
     # The logged IMU fields: arrays for CDR, else the values the reference decodes
     col = imu.column if cdr else imu.values
 
     def vec(at: int, k: int = 3) -> Any:
         """Each tick's ``k`` values from OUT_* index ``at`` on (rows of a list, or an array)."""
-        return rows(out[:, at : at + k])
+        return py(out[:, at : at + k])
 
     if "imu" in want:
         got["imu"].add(
@@ -277,7 +271,7 @@ def build_messages(
                     seq,
                     vec(cc.OUT_THRUST, 4),
                     vec(cc.OUT_DEMAND, 4),
-                    rows(out[:, cc.OUT_SATURATED : cc.OUT_SATURATED + 4] != 0.0),
+                    py(out[:, cc.OUT_SATURATED : cc.OUT_SATURATED + 4] != 0.0),
                     vec(cc.OUT_V),
                     vec(cc.OUT_V_APPLIED),
                     vec(cc.OUT_DELTA),
@@ -287,7 +281,7 @@ def build_messages(
                     vec(cc.OUT_M_FF),
                     [seg_mode[i] for i in seg.tolist()],
                     py(out[:, cc.OUT_USE_FF] != 0.0),
-                    rows(run.cmd[lo:hi]),
+                    py(run.cmd[lo:hi]),
                     repeat(0.0, m),  # IMU sample to command: no time passes in a re-run
                 ],
             ),
