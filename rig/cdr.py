@@ -172,13 +172,18 @@ class Layout:
         starts = np.cumsum(lengths) - lengths
         return rows[keep].tobytes(), starts, lengths
 
-    def decode_columns(self, data: Any, starts: Any, ends: Any) -> dict[str, Any]:
+    def decode_columns(
+        self, data: Any, starts: Any, ends: Any, *, fast: bool = False
+    ) -> dict[str, Any]:
         """The payloads ``data[starts[i]:ends[i]]`` (``data`` a uint8 array) as columns by JSON
-        name: an array per field (n rows of a tuple's values), a list of str for the string."""
+        name: an array per field (n rows of a tuple's values), a list of str for the string.
+        ``fast``: gather the payloads with numba (rig.chunkjit) where it is installed, for
+        callers that have loaded it anyway; the same columns and errors."""
         starts = np.asarray(starts, dtype=np.int64)
         ends = np.asarray(ends, dtype=np.int64)
         n = starts.size
         size = ends - starts
+        kernels = _kernels() if fast else None
         if n == 0:
             cols: dict[str, Any] = {
                 f.name: np.zeros((0, f.count) if f.count else 0) for f in self.fields
@@ -193,12 +198,19 @@ class Layout:
                 f"{self.schema_name}: message {i} has {int(size[i])} bytes, shorter than the"
                 f" {self.prefix} of its fixed part"
             )
-        # Each fixed part cut out and joined (bytes.join: a fancy index of n x prefix int64
-        # positions cost several times more), then read as one array.
+        outside = np.flatnonzero((starts < 0) | (ends > len(data)))
+        if outside.size:
+            raise CdrError(f"{self.schema_name}: message {int(outside[0])} lies outside the data")
         view = memoryview(data)
-        at = starts.tolist()
-        parts = map(view.__getitem__, map(slice, at, (starts + self.prefix).tolist()))
-        fixed = np.frombuffer(b"".join(parts), dtype=self.dtype)
+        if kernels is not None:
+            data = kernels.readonly(data)
+            fixed = kernels.rows(data, starts, self.prefix).view(self.dtype).reshape(n)
+        else:
+            # Each fixed part cut out and joined (bytes.join: a fancy index of n x prefix
+            # int64 positions cost several times more), then read as one array.
+            at = starts.tolist()
+            parts = map(view.__getitem__, map(slice, at, (starts + self.prefix).tolist()))
+            fixed = np.frombuffer(b"".join(parts), dtype=self.dtype)
         bad = np.flatnonzero(fixed["header"] != _HEADER_U32)
         if bad.size:
             i = int(bad[0])
@@ -220,7 +232,11 @@ class Layout:
         if bool((size < self.tail_at + 5).any()):
             i = int(np.flatnonzero(size < self.tail_at + 5)[0])
             raise CdrError(f"{self.schema_name}: message {i} ends before its string")
-        length = data[starts[:, None] + self.tail_at + np.arange(4)].view("<u4").reshape(n)
+        if kernels is not None:
+            words = kernels.rows(data, starts + self.tail_at, 4)
+        else:
+            words = data[starts[:, None] + self.tail_at + np.arange(4)]
+        length = words.view("<u4").reshape(n)
         wrong = np.flatnonzero(self.tail_at + 4 + length.astype(np.int64) != size)
         if wrong.size:
             i = int(wrong[0])
@@ -229,14 +245,55 @@ class Layout:
                 " the message"
             )
         # The few distinct texts (modes, statuses, names), each checked and decoded once.
-        spans = map(slice, (starts + self.tail_at + 4).tolist(), ends.tolist())
-        texts = list(map(bytes, map(view.__getitem__, spans)))
+        text_at = starts + self.tail_at + 4
+        told = None if kernels is None else kernels.text_codes(data, text_at, ends)
+        if told is not None:
+            codes, firsts = told
+            texts = [
+                _string_text(self, bytes(view[text_at[i] : ends[i]]), i) for i in firsts.tolist()
+            ]
+            out[self.string] = list(map(texts.__getitem__, codes.tolist()))
+            return out
+        spans = map(slice, text_at.tolist(), ends.tolist())
+        raws = list(map(bytes, map(view.__getitem__, spans)))
         known: dict[bytes, str] = {}
-        for i, raw in enumerate(texts):
+        for i, raw in enumerate(raws):
             if raw not in known:
                 known[raw] = _string_text(self, raw, i)
-        out[self.string] = list(map(known.__getitem__, texts))
+        out[self.string] = list(map(known.__getitem__, raws))
         return out
+
+
+class _Kernels:
+    """rig.chunkjit's gathers, for :meth:`Layout.decode_columns`."""
+
+    def __init__(self) -> None:
+        from rig.chunkjit import rows, text_codes
+
+        self.rows = rows
+        self.text_codes = text_codes
+
+    @staticmethod
+    def readonly(data: Any) -> Any:
+        """``data`` as the kernels take it: a read-only contiguous uint8 array."""
+        a = np.ascontiguousarray(data, dtype=np.uint8)
+        if a.flags.writeable:
+            a = a.view()
+            a.flags.writeable = False
+        return a
+
+
+_KERNELS: list[_Kernels | None] = []
+
+
+def _kernels() -> _Kernels | None:
+    """The numba gathers, None without numba (imported once, when first asked for)."""
+    if not _KERNELS:
+        try:
+            _KERNELS.append(_Kernels())
+        except ImportError:
+            _KERNELS.append(None)
+    return _KERNELS[0]
 
 
 def _json_value(v: Any) -> Any:

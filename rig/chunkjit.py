@@ -1,5 +1,6 @@
-"""The record assembly of :meth:`rig.recorder.McapWriter.add_messages` in a numba kernel, and
-the JSON arrays of payloads that rig.logcolumns decodes.
+"""The record assembly of :meth:`rig.recorder.McapWriter.add_messages` in a numba kernel, the
+JSON arrays of payloads that rig.logcolumns decodes, and the gathers of CDR payloads that
+rig.cdr decodes as columns.
 
 A chunk's records are each message's 33-byte head followed by its payload. Joining them with
 ``bytes.join`` costs about half a microsecond per piece, and a re-run's log has two pieces per
@@ -89,4 +90,72 @@ def json_array(data: U8, starts: I64, ends: I64) -> U8:
     return out
 
 
-__all__ = ["assemble", "json_array"]
+@njit(f"void({_RO}, i8[::1], u1[:, ::1])", cache=True, nogil=True)
+def _rows(data: U8, starts: I64, out: U8) -> None:  # pragma: no cover - compiled
+    width = out.shape[1]
+    for i in range(starts.shape[0]):
+        s = starts[i]
+        out[i, :] = data[s : s + width]
+
+
+def rows(data: U8, starts: I64, width: int) -> U8:
+    """``data[starts[i]:starts[i] + width]`` of each i, as the rows of a new (n, width) array
+    (the fixed parts of CDR payloads). The caller has checked that every row lies in
+    ``data``."""
+    out = np.empty((len(starts), width), dtype=np.uint8)
+    _rows(data, starts, out)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _equal(data: U8, a: int, b: int, n: int) -> bool:  # pragma: no cover - compiled
+    for j in range(n):  # noqa: SIM110 (numba compiles no generator for all())
+        if data[a + j] != data[b + j]:
+            return False
+    return True
+
+
+@njit(f"i8({_RO}, i8[::1], i8[::1], i8[::1], i8[::1])", cache=True, nogil=True)
+def _text_codes(
+    data: U8, starts: I64, ends: I64, codes: I64, firsts: I64
+) -> int:  # pragma: no cover - compiled; tests/test_cdr.py runs it
+    k = 0  # distinct texts so far; firsts[c] is the first message with text c
+    last = -1
+    for i in range(starts.shape[0]):
+        s = starts[i]
+        n = ends[i] - s
+        found = -1
+        # the previous message's text first: a mode or a status changes seldom
+        f = -1 if last < 0 else firsts[last]
+        if f >= 0 and ends[f] - starts[f] == n and _equal(data, starts[f], s, n):
+            found = last
+        if found < 0:
+            for c in range(k):
+                f = firsts[c]
+                if c != last and ends[f] - starts[f] == n and _equal(data, starts[f], s, n):
+                    found = c
+                    break
+        if found < 0:
+            if k == firsts.shape[0]:
+                return -1
+            firsts[k] = i
+            found = k
+            k += 1
+        codes[i] = found
+        last = found
+    return k
+
+
+def text_codes(data: U8, starts: I64, ends: I64, most: int = 64) -> tuple[I64, I64] | None:
+    """The byte strings ``data[starts[i]:ends[i]]`` told apart, byte for byte: (the number of
+    each one's string, in order of first appearance; the first message with each), or None if
+    there are more than ``most`` different ones."""
+    codes = np.empty(len(starts), dtype=np.int64)
+    firsts = np.empty(most, dtype=np.int64)
+    k = _text_codes(data, starts, ends, codes, firsts)
+    if k < 0:
+        return None
+    return codes, firsts[:k]
+
+
+__all__ = ["assemble", "json_array", "rows", "text_codes"]

@@ -106,14 +106,29 @@ def test_columns_codec_equals_the_per_message_one(data: st.DataObject, cls: type
     assert buf == b"".join(one)
     assert lengths.tolist() == [len(p) for p in one]
     raw = np.frombuffer(buf, dtype=np.uint8)
-    cols = lay.decode_columns(raw, starts, starts + lengths)
-    for i, m in enumerate(msgs):
-        for f in lay.fields:
-            v = cols[f.name][i]
-            got = tuple(v.tolist()) if f.count else v.item()
-            assert _same(got, getattr(m, f.name)), f.name
-        if lay.string is not None:
-            assert cols[lay.string][i] == getattr(m, lay.string)
+    for fast in (False, True):  # numba's gathers give the same columns
+        cols = lay.decode_columns(raw, starts, starts + lengths, fast=fast)
+        for i, m in enumerate(msgs):
+            for f in lay.fields:
+                v = cols[f.name][i]
+                got = tuple(v.tolist()) if f.count else v.item()
+                assert _same(got, getattr(m, f.name)), f.name
+            if lay.string is not None:
+                assert cols[lay.string][i] == getattr(m, lay.string)
+
+
+@pytest.mark.parametrize("fast", [False, True])
+def test_more_texts_than_the_gather_tells_apart_decode_too(fast: bool) -> None:
+    lay = LAYOUTS[StateMsg]
+    msgs = [dataclasses.replace(_state(), mode=f"MODE{i % 90}") for i in range(200)]
+    buf, starts, lengths = lay.encode_columns(
+        {n: [getattr(m, n) for m in msgs] for n in lay.order}, 200
+    )
+    raw = np.frombuffer(buf, dtype=np.uint8)
+    cols = lay.decode_columns(raw, starts, starts + lengths, fast=fast)
+    assert cols["mode"] == [m.mode for m in msgs]
+    writable = raw.copy()  # the gathers take a writable array too
+    assert lay.decode_columns(writable, starts, starts + lengths, fast=fast)["mode"] == cols["mode"]
 
 
 def _state() -> StateMsg:
@@ -134,14 +149,18 @@ def test_bad_payloads_are_refused_naming_what_is_wrong() -> None:
         lay.decode(good[:-1] + b"x")
     raw = np.frombuffer(good + good[:-1] + b"x", dtype=np.uint8)
     n = len(good)
-    with pytest.raises(CdrError, match="message 1's string is not NUL-terminated"):
-        lay.decode_columns(raw, np.array([0, n]), np.array([n, 2 * n]))
     bad = bytearray(good * 2)
     bad[n + 1] = 7
-    with pytest.raises(CdrError, match="message 1 has encapsulation header 00070000"):
-        lay.decode_columns(
-            np.frombuffer(bytes(bad), np.uint8), np.array([0, n]), np.array([n, 2 * n])
-        )
+    for fast in (False, True):
+        with pytest.raises(CdrError, match="message 1's string is not NUL-terminated"):
+            lay.decode_columns(raw, np.array([0, n]), np.array([n, 2 * n]), fast=fast)
+        with pytest.raises(CdrError, match="message 1 has encapsulation header 00070000"):
+            lay.decode_columns(
+                np.frombuffer(bytes(bad), np.uint8), np.array([0, n]), np.array([n, 2 * n]),
+                fast=fast,
+            )  # fmt: skip
+        with pytest.raises(CdrError, match="message 1 lies outside the data"):
+            lay.decode_columns(raw, np.array([0, n + 4]), np.array([n, 2 * n + 4]), fast=fast)
 
 
 @SETTINGS
@@ -152,8 +171,18 @@ def test_any_bytes_decode_or_raise_cdr_error(cls: type[Any], junk: bytes) -> Non
         with contextlib.suppress(CdrError):
             lay.decode(payload)
         raw = np.frombuffer(payload, dtype=np.uint8)
-        with contextlib.suppress(CdrError):
-            lay.decode_columns(raw, np.array([0]), np.array([len(payload)]))
+        got = []
+        for fast in (False, True):  # the same columns, or the same error
+            try:
+                got.append(lay.decode_columns(raw, [0, 0], [len(payload)] * 2, fast=fast))
+            except CdrError as err:
+                got.append(str(err))
+        if isinstance(got[0], str):
+            assert got[1] == got[0]
+        else:
+            assert set(got[0]) == set(got[1])
+            for k, v in got[0].items():
+                assert np.array_equal(v, got[1][k], equal_nan=not isinstance(v, list)), k
 
 
 def test_messages_without_a_fixed_layout_have_none() -> None:
