@@ -30,7 +30,7 @@ from rig.logio import (
     _OP_SCHEMA,
     LogError,
     _channel_record,
-    _decompress,
+    _decompress_many,
     _records,
     _schema_record,
     _string,
@@ -301,12 +301,13 @@ def read_columns(
     recs: dict[str, list[Any]] = {t: [] for t in topics}
     parts: dict[str, list[dict[str, Any]]] = {t: [] for t in topics}  # CDR columns, by batch
     lengths = np.arange(1, 9)
-    batch: list[bytes] = []
+    frames: list[tuple[str, Any, int]] = []  # the batch's chunks, compressed (see decode_batch)
     batch_chunk: list[int] = []
     # per topic: (position in the batch, the chunk's message index entries for it)
     batch_index: dict[str, list[tuple[int, bytes]]] = {t: [] for t in topics}
 
     def decode_batch() -> bool:
+        batch = _decompress_many(frames)
         big = b"".join(batch)
         sizes = np.array([len(x) for x in batch], dtype=np.int64)
         bases = np.concatenate(([0], np.cumsum(sizes)[:-1]))
@@ -331,18 +332,21 @@ def read_columns(
             if topic in located:
                 pass
             elif topic in cdr_of:
-                parts[topic].append(cdr_of[topic].decode_columns(data, start + _MSG_DATA, end))
+                parts[topic].append(
+                    cdr_of[topic].decode_columns(data, start + _MSG_DATA, end, fast=compiled)
+                )
             else:
                 recs[topic].extend(decode[topic](join(data, view, start + _MSG_DATA, end)))
             chunk_no = np.repeat(np.array(batch_chunk, dtype=np.int64)[where], counts)
             keys[topic].append((chunk_no << 40) + offsets)
             stamps[topic].append(entry[:, 0].astype(np.int64))
             items.clear()
-        batch.clear()
+        frames.clear()
         batch_chunk.clear()
         return True
 
     join = _joiner() if compiled else _join_py
+    whole = memoryview(buf)  # (slices of it copy nothing)
     held = 0
     for ci, (a, b, indexes, _trusted) in enumerate(chunks):
         _start, _end, usize, _crc = _CHUNK.unpack_from(buf, a)
@@ -351,23 +355,22 @@ def read_columns(
         off += 8
         if off + rlen > b:
             return None
-        raw = _decompress(kind, buf[off : off + rlen], usize)
         mine = [(want[cid], ia, ib) for cid, ia, ib in indexes if cid in want and ib > ia]
         if not mine:
             continue
-        pos = len(batch)
-        batch.append(raw)
+        pos = len(frames)
+        frames.append((kind, whole[off : off + rlen], usize))
         batch_chunk.append(ci)
         for topic, ia, ib in mine:
             if (ib - ia) % 16:
                 return None
             batch_index[topic].append((pos, buf[ia:ib]))
-        held += len(raw)
+        held += usize
         if held >= _BATCH_BYTES:
             if not decode_batch():
                 return None
             held = 0
-    if batch and not decode_batch():
+    if frames and not decode_batch():
         return None
     # per topic: keys, times, records, CDR columns
     ordered: dict[str, tuple[Any, Any, Any, dict[str, Any] | None]] = {}

@@ -157,6 +157,22 @@ def _decompress(kind: str, data: bytes, size: int) -> bytes:
     raise _Unsupported(kind)
 
 
+def _decompress_many(frames: list[tuple[str, Any, int]]) -> list[Any]:
+    """The chunks ``frames`` ((compression, data, uncompressed size) each) decompressed:
+    zstd ones together on every core (zstandard releases the GIL), the same bytes as
+    :func:`_decompress` of each."""
+    if len(frames) < 2 or any(kind != "zstd" for kind, _d, _n in frames):
+        return [_decompress(kind, data, size) for kind, data, size in frames]
+    import zstandard
+
+    sizes = struct.pack(f"<{len(frames)}Q", *(size for _k, _d, size in frames))
+    # threads=-1 ran on one core here (zstandard 0.26); a count of them uses them all
+    got = zstandard.ZstdDecompressor().multi_decompress_to_buffer(
+        [data for _k, data, _n in frames], decompressed_sizes=sizes, threads=os.cpu_count() or 1
+    )
+    return [got[i] for i in range(len(got))]
+
+
 def _fast_iter(p: Path, topics: list[str] | None) -> Iterator[LoggedMessage]:
     buf = p.read_bytes()
     if not buf.startswith(_MAGIC):
