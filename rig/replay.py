@@ -989,23 +989,29 @@ def compiled_run(path: Path, cfg: RigConfig, *, full: bool) -> KernelRun | None:
     plan = _column_plan(path)
     if plan is None:
         return None
-    child = _CommandsChild(path, plan)
+    # CDR commands are columns read with the rest, in a few milliseconds; JSON ones are
+    # decoded by a forked child meanwhile (rig.cdr: they take longer than the kernel).
+    cdr_commands = any(plan[1][cid] == "control" for cid in plan[3])
+    child = None if cdr_commands else _CommandsChild(path, plan)
     try:
         return _compiled_run(path, cfg, plan, child, full)
     finally:
-        child.close()
+        if child is not None:
+            child.close()
 
 
 def _compiled_run(
-    path: Path, cfg: RigConfig, plan: _Plan, child: _CommandsChild, full: bool
+    path: Path, cfg: RigConfig, plan: _Plan, child: _CommandsChild | None, full: bool
 ) -> KernelRun | None:
+    """The kernel's run; the logged commands from ``child``, or when it is None from the log's
+    CDR control columns, read with the other topics."""
     import numpy as np
 
     from control import compiled as cc
     from control.geometric import _is_level_hold
 
     n_probes = len(cfg.probe)
-    topics = (*(t for t in _COLUMN_TOPICS if t != "control"), "wind")
+    topics = (*(t for t in _COLUMN_TOPICS if t != "control" or child is None), "wind")
     if full:
         topics += ("esc",)
     try:
@@ -1212,7 +1218,11 @@ def _compiled_run(
         )  # fmt: skip
         if bad >= 0:
             return None
-    logged = child.result()
+    logged = (
+        child.result()
+        if child is not None
+        else np.array(cols["control"].column("thrust_cmd_N"), dtype=np.float64)
+    )
     if logged is None or logged.ndim != 2 or logged.shape[1] != 4 or not np.isfinite(logged).all():
         return None
     run = KernelRun(cmd, logged, loop.dt)

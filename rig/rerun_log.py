@@ -484,7 +484,7 @@ def _events(run: KernelRun, dst: _Out, lo: int, hi: int) -> None:
         return
     assert run.cols is not None
     p_t = run.cols["probes"].t_ns[sel]
-    p_idx = np.array([run.cols["probes"].recs[i].probe for i in sel.tolist()], dtype=np.int64)
+    p_idx = np.asarray(run.cols["probes"].column("probe"), dtype=np.int64).reshape(-1)[sel]
     p_row = run.probe_row
     now = run.t_ns
     limit_ns = loop.supervisor.limits.probe_timeout_s * 1e9
