@@ -30,6 +30,7 @@ import struct
 import tempfile
 import zlib
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from itertools import repeat, starmap
 from pathlib import Path
 from typing import IO, Any
@@ -258,7 +259,7 @@ def _chunk_index_record(
     return struct.pack("<BQ", Opcode.CHUNK_INDEX, len(body)) + body
 
 
-_COMPRESS_BATCH = 128  # chunks compressed together by add_messages
+_COMPRESS_BATCH = 32  # chunks compressed together by add_messages
 
 
 class Payloads:
@@ -495,13 +496,15 @@ class McapWriter:
         counts: list[tuple[int, int]],
         t0: int,
         t1: int,
+        crc: int | None = None,
     ) -> None:
-        """Write one chunk (``raw``, compressed unless ``packed`` is given) and its message
-        indexes (``index``: the records, in ``counts``' channel order) in one write."""
+        """Write one chunk (``raw``, compressed unless ``packed`` is given; ``crc`` its CRC-32
+        where known) and its message indexes (``index``: the records, in ``counts``' channel
+        order) in one write."""
         if packed is None:
             packed = self._zstd.compress(raw)
         n_raw = len(raw)
-        chunk = _chunk_record(t0, t1, n_raw, zlib.crc32(raw), packed)
+        chunk = _chunk_record(t0, t1, n_raw, zlib.crc32(raw) if crc is None else crc, packed)
         start = self._pos
         offsets: list[tuple[int, int]] = []
         offset = start + len(chunk)
@@ -518,6 +521,16 @@ class McapWriter:
         self._chunk_count += 1
         self._first_ns = t0 if self._first_ns is None else min(self._first_ns, t0)
         self._last_ns = max(self._last_ns, t1)
+
+    def _pack(self, frames: Any, raws: list[memoryview]) -> tuple[list[bytes], list[int]]:
+        """The chunks ``frames`` (a BufferWithSegments of ``raws``) compressed, each as
+        compress() would, on every core; and each one's CRC-32 (zlib releases the GIL too)."""
+        if len(raws) == 1:
+            done = [self._zstd.compress(raws[0])]
+        else:
+            res = self._zstd.multi_compress_to_buffer(frames, threads=-1)
+            done = [res[i].tobytes() for i in range(len(raws))]
+        return done, [zlib.crc32(r) for r in raws]
 
     def add_messages(
         self,
@@ -620,60 +633,81 @@ class McapWriter:
         p = 0
         cum = np.concatenate(([0], ends))  # record bytes before each message
         raws: dict[int, memoryview] = {}
-        packed: dict[int, bytes] = {}
-        scratch = np.zeros(0, dtype=np.uint8)  # reused: each batch is written before the next
-        for k in range(len(bounds) - 1):
-            a, b = bounds[k], bounds[k + 1]
-            if k < n_done and k not in raws:
-                # The next few finished chunks (the first after what was open) assembled in
-                # one buffer and compressed on every core at once (zstandard releases the
-                # GIL; the bytes are compress()'s).
-                batch = range(k, min(k + _COMPRESS_BATCH, n_done))
-                m_a, m_b = bounds[k], bounds[batch[-1] + 1]
-                lead = head if k == 0 else 0
-                cuts = [lead + int(cum[bounds[kk]] - cum[m_a]) for kk in batch[1:]]
-                total = lead + int(cum[m_b] - cum[m_a])
-                if len(scratch) < total:
-                    scratch = np.empty(total, dtype=np.uint8)
-                if lead:
-                    scratch[:lead] = np.frombuffer(self._chunk, dtype=np.uint8)
-                assemble(hv, pl, m_a, m_b, scratch, lead)
-                view = scratch.data
-                edges = [0, *cuts, total]
-                for i, kk in enumerate(batch):
-                    raws[kk] = view[edges[i] : edges[i + 1]]
-                if len(batch) > 1:
-                    segments = np.empty((len(batch), 2), dtype=np.uint64)
-                    segments[:, 0] = edges[:-1]
-                    segments[:, 1] = np.diff(edges)
-                    res = self._zstd.multi_compress_to_buffer(
-                        zstandard.BufferWithSegments(view[:total], segments.tobytes()),
-                        threads=-1,
-                    )
-                    packed.update((kk, res[i].tobytes()) for i, kk in enumerate(batch))
-                else:
-                    packed[k] = self._zstd.compress(raws[k])
-            while p < len(pending) and pending[p][0] < b:
-                self._write(pending[p][1])
-                p += 1
-            if a == b:
-                continue
-            t_a, t_b = int(t_lo[k]), int(t_hi[k])
-            if k == 0 and head:
-                t_a, t_b = min(t_a, self._t0), max(t_b, self._t1)
-            if k < n_done:
-                self._write_chunk(
-                    raws.pop(k), packed.pop(k), b"".join(index_parts[k]), counts[k], t_a, t_b
-                )
-                self._chunk = bytearray()
-                self._index = {}
-                continue
-            # the rest stays open, as add_message leaves it
-            self._t0, self._t1 = t_a, t_b
-            rest = np.empty(int(cum[b] - cum[a]), dtype=np.uint8)
-            assemble(hv, pl, a, b, rest, 0)
-            self._chunk += rest.data
-            self._index = still_open
+        packed: dict[int, tuple[bytes, int]] = {}  # chunk -> (compressed, CRC of the raw)
+        # Two buffers, batches in turn: a batch is written before the one after next reuses its.
+        scratch = [np.zeros(0, dtype=np.uint8), np.zeros(0, dtype=np.uint8)]
+        batches = [
+            range(k, min(k + _COMPRESS_BATCH, n_done)) for k in range(0, n_done, _COMPRESS_BATCH)
+        ]
+        compressing: dict[int, Any] = {}  # batch number -> its compression (a future)
+
+        def start(j: int) -> None:
+            """Assemble batch j's chunks in one buffer and start their compression in the
+            worker thread, on every core (zstandard releases the GIL; the bytes are
+            compress()'s): the next batch is assembled, and this one written, meanwhile."""
+            batch = batches[j]
+            k = batch[0]
+            m_a, m_b = bounds[k], bounds[batch[-1] + 1]
+            lead = head if k == 0 else 0
+            cuts = [lead + int(cum[bounds[kk]] - cum[m_a]) for kk in batch[1:]]
+            total = lead + int(cum[m_b] - cum[m_a])
+            if len(scratch[j % 2]) < total:
+                scratch[j % 2] = np.empty(total, dtype=np.uint8)
+            buf = scratch[j % 2]
+            if lead:
+                buf[:lead] = np.frombuffer(self._chunk, dtype=np.uint8)
+            assemble(hv, pl, m_a, m_b, buf, lead)
+            view = buf.data
+            edges = [0, *cuts, total]
+            for i, kk in enumerate(batch):
+                raws[kk] = view[edges[i] : edges[i + 1]]
+            segments = np.empty((len(batch), 2), dtype=np.uint64)
+            segments[:, 0] = edges[:-1]
+            segments[:, 1] = np.diff(edges)
+            frames = zstandard.BufferWithSegments(view[:total], segments.tobytes())
+            mine = [raws[kk] for kk in batch]
+            compressing[j] = worker.submit(self._pack, frames, mine)
+
+        def finish(j: int) -> None:
+            done, crcs = compressing.pop(j).result()
+            for kk, pk, crc in zip(batches[j], done, crcs, strict=True):
+                packed[kk] = (pk, crc)
+
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-zstd") as worker:
+            try:
+                for k in range(len(bounds) - 1):
+                    a, b = bounds[k], bounds[k + 1]
+                    if k < n_done and k % _COMPRESS_BATCH == 0:
+                        j = k // _COMPRESS_BATCH
+                        if j not in compressing:
+                            start(j)
+                        if j + 1 < len(batches):
+                            start(j + 1)  # assembled while batch j compresses
+                        finish(j)
+                    while p < len(pending) and pending[p][0] < b:
+                        self._write(pending[p][1])
+                        p += 1
+                    if a == b:
+                        continue
+                    t_a, t_b = int(t_lo[k]), int(t_hi[k])
+                    if k == 0 and head:
+                        t_a, t_b = min(t_a, self._t0), max(t_b, self._t1)
+                    if k < n_done:
+                        index = b"".join(index_parts[k])
+                        pk, crc = packed.pop(k)
+                        self._write_chunk(raws.pop(k), pk, index, counts[k], t_a, t_b, crc)
+                        self._chunk = bytearray()
+                        self._index = {}
+                        continue
+                    # the rest stays open, as add_message leaves it
+                    self._t0, self._t1 = t_a, t_b
+                    rest = np.empty(int(cum[b] - cum[a]), dtype=np.uint8)
+                    assemble(hv, pl, a, b, rest, 0)
+                    self._chunk += rest.data
+                    self._index = still_open
+            finally:
+                for fut in compressing.values():
+                    fut.cancel()
         while p < len(pending):
             self._write(pending[p][1])
             p += 1
