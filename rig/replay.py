@@ -17,10 +17,12 @@ drives the Loop itself, the reference (tests/test_replay_fast.py compares the tw
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import math
 import operator
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -1244,11 +1246,32 @@ def _compiled_run(
     return run
 
 
+@contextmanager
+def gc_paused() -> Iterator[None]:
+    """The cyclic garbage collector off within (and as it was after): a re-run makes hundreds
+    of thousands of small objects and no cycles, and a full collection among them took 98-122
+    ms of a 10 s log's 250-480 ms re-run."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
 def _compiled_rerun(
     path: Path, cfg: RigConfig, wall0: float, out: Path | None = None
 ) -> RerunResult | None:
     """The re-run's result from the compiled kernel (and its new log at ``out``, by
     rig.rerun_log), or None where it does not apply."""
+    with gc_paused():
+        return _compiled_rerun_body(path, cfg, wall0, out)
+
+
+def _compiled_rerun_body(
+    path: Path, cfg: RigConfig, wall0: float, out: Path | None
+) -> RerunResult | None:
     import numpy as np
 
     try:

@@ -21,7 +21,6 @@ tests/test_rerun_log.py compares these logs with the Python re-run's, message fo
 
 from __future__ import annotations
 
-import gc
 import math
 from itertools import accumulate, repeat
 from pathlib import Path
@@ -67,6 +66,7 @@ from rig.replay import (
     SLOT_WIND,
     SLOTS,
     KernelRun,
+    gc_paused,
     new_per_tick,
 )
 
@@ -602,9 +602,7 @@ def write_log(run: KernelRun, cfg: RigConfig, path: Path) -> None:
 
     assert run.imu is not None
     m = len(run.imu)
-    enabled = gc.isenabled()
-    gc.disable()  # hundreds of thousands of small objects, no cycles
-    try:
+    with gc_paused():
         try:
             rec = Recorder(
                 path,
@@ -632,9 +630,6 @@ def write_log(run: KernelRun, cfg: RigConfig, path: Path) -> None:
             rec.close()
         except OSError as err:
             raise LogError(f"{path}: cannot write the re-run's log: {err}") from err
-    finally:
-        if enabled:
-            gc.enable()
 
 
 class _Columns:
