@@ -132,10 +132,14 @@ class Layout:
             return got
         return {name: _json_value(v) for name, v in self.values(payload).items()}
 
-    def encode_columns(self, columns: dict[str, Any], n: int) -> tuple[bytes, Any, Any]:
+    def encode_columns(
+        self, columns: dict[str, Any], n: int, *, fast: bool = False
+    ) -> tuple[bytes, Any, Any]:
         """``n`` payloads, from one column per field (an array of n values, or n rows of a
         tuple's values, or one value for all; a string column a sequence of str, or one str):
-        (one buffer of them all, each one's start, each one's length)."""
+        (one buffer of them all, each one's start, each one's length). ``fast``: join the
+        fixed parts and the strings with numba (rig.chunkjit) where it is installed; the same
+        bytes."""
         if n == 0:
             return b"", np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
         rec = np.zeros(n, dtype=self.dtype)
@@ -159,17 +163,20 @@ class Layout:
         codes = np.fromiter(map(index.__getitem__, texts), dtype=np.int64, count=n)
         pad = self.tail_at - self.prefix
         tails = [_string_tail(f"{self.schema_name}.{self.string}", pad, v) for v in index]
-        width = self.prefix + max(len(t) for t in tails)
-        rows = np.zeros((n, width), dtype=np.uint8)
-        rows[:, : self.prefix] = fixed
         tail_len = np.array([len(t) for t in tails], dtype=np.int64)
-        tail_rows = np.zeros((len(tails), width - self.prefix), dtype=np.uint8)
+        tail_rows = np.zeros((len(tails), int(tail_len.max())), dtype=np.uint8)
         for i, t in enumerate(tails):
             tail_rows[i, : len(t)] = np.frombuffer(t, dtype=np.uint8)
-        rows[:, self.prefix :] = tail_rows[codes.reshape(-1)]
-        lengths = self.prefix + tail_len[codes.reshape(-1)]
-        keep = np.arange(width)[None, :] < lengths[:, None]
+        lengths = self.prefix + tail_len[codes]
         starts = np.cumsum(lengths) - lengths
+        kernels = _kernels() if fast else None
+        if kernels is not None:
+            return kernels.with_tails(fixed, tail_rows, tail_len, codes), starts, lengths
+        width = self.prefix + tail_rows.shape[1]
+        rows = np.zeros((n, width), dtype=np.uint8)
+        rows[:, : self.prefix] = fixed
+        rows[:, self.prefix :] = tail_rows[codes]
+        keep = np.arange(width)[None, :] < lengths[:, None]
         return rows[keep].tobytes(), starts, lengths
 
     def decode_columns(
@@ -265,13 +272,15 @@ class Layout:
 
 
 class _Kernels:
-    """rig.chunkjit's gathers, for :meth:`Layout.decode_columns`."""
+    """rig.chunkjit's kernels, for :meth:`Layout.decode_columns` and
+    :meth:`Layout.encode_columns`."""
 
     def __init__(self) -> None:
-        from rig.chunkjit import rows, text_codes
+        from rig.chunkjit import rows, text_codes, with_tails
 
         self.rows = rows
         self.text_codes = text_codes
+        self.with_tails = with_tails
 
     @staticmethod
     def readonly(data: Any) -> Any:

@@ -146,6 +146,32 @@ def _text_codes(
     return k
 
 
+@njit("void(u1[:, ::1], u1[:, ::1], i8[::1], i8[::1], u1[::1])", cache=True, nogil=True)
+def _with_tails(
+    fixed: U8, tails: U8, tail_len: I64, codes: I64, out: U8
+) -> None:  # pragma: no cover - compiled; tests/test_cdr.py runs it
+    width = fixed.shape[1]
+    pos = 0
+    for i in range(fixed.shape[0]):
+        for j in range(width):
+            out[pos + j] = fixed[i, j]
+        pos += width
+        c = codes[i]
+        n = tail_len[c]
+        for j in range(n):
+            out[pos + j] = tails[c, j]
+        pos += n
+
+
+def with_tails(fixed: U8, tails: U8, tail_len: I64, codes: I64) -> bytes:
+    """Row i of ``fixed`` followed by the first ``tail_len[c]`` bytes of row c of ``tails``,
+    c = ``codes[i]``, for each i in turn (CDR payloads with a string: the fixed part, then the
+    string's bytes), as one bytes object."""
+    out = np.empty(fixed.size + int(tail_len[codes].sum()), dtype=np.uint8)
+    _with_tails(fixed, tails, tail_len, codes, out)
+    return out.tobytes()
+
+
 def text_codes(data: U8, starts: I64, ends: I64, most: int = 64) -> tuple[I64, I64] | None:
     """The byte strings ``data[starts[i]:ends[i]]`` told apart, byte for byte: (the number of
     each one's string, in order of first appearance; the first message with each), or None if
@@ -158,4 +184,4 @@ def text_codes(data: U8, starts: I64, ends: I64, most: int = 64) -> tuple[I64, I
     return codes, firsts[:k]
 
 
-__all__ = ["assemble", "json_array", "rows", "text_codes"]
+__all__ = ["assemble", "json_array", "rows", "text_codes", "with_tails"]

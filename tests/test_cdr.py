@@ -105,6 +105,9 @@ def test_columns_codec_equals_the_per_message_one(data: st.DataObject, cls: type
     one = [lay.encode_msg(m) for m in msgs]
     assert buf == b"".join(one)
     assert lengths.tolist() == [len(p) for p in one]
+    fast = lay.encode_columns(columns, len(msgs), fast=True)  # numba's join, the same bytes
+    assert fast[0] == buf and fast[1].tolist() == starts.tolist()
+    assert fast[2].tolist() == lengths.tolist()
     raw = np.frombuffer(buf, dtype=np.uint8)
     for fast in (False, True):  # numba's gathers give the same columns
         cols = lay.decode_columns(raw, starts, starts + lengths, fast=fast)
