@@ -872,8 +872,8 @@ class KernelRun:
     t_s: Any = None
     t0: int = 0
     modes: list[str] | None = None
-    q_d: list[Any] | None = None
-    """The setpoint quaternion each tick logs (Loop._q_d)."""
+    q_d: Any = None
+    """(ticks, 4) the setpoint quaternion each tick logs (Loop._q_d)."""
     segment: Any = None
     """(ticks,) the parameter segment of each tick: an index into ``cps``."""
     cps: list[Any] | None = None
@@ -1239,7 +1239,7 @@ def _compiled_run(
     run.full, run.out, run.loop, run.clock, run.cols, run.imu = True, out, loop, clock, cols, imu
     run.t_ns = imu_t_ns if m == n_imu else imu_t_ns[runnable]
     run.t_s, run.t0, run.modes = t_s, t0, modes
-    run.q_d = [q_vals[i] for i in q_idx.tolist()]
+    run.q_d = np.array(q_vals, dtype=np.float64).reshape(-1, 4)[q_idx]
     run.cps = [cp for _a, cp, _pr in segments]
     run.row, run.probe_sel, run.probe_row, run.probe_t_s = row, sel, p_row[sel], pt_a
     run.captured = capture.items if capture is not None else []

@@ -142,7 +142,7 @@ def _encode_all(encoding: str, cls: type[Any], columns: list[Any]) -> list[bytes
         name: next(c) if isinstance(c, repeat) else c
         for name, c in zip(lay.order, columns, strict=True)
     }
-    buf, _starts, lengths = lay.encode_columns(cols, n)
+    buf, _starts, lengths = lay.encode_columns(cols, n, fast=True)
     return _Joined(buf, lengths)
 
 
@@ -239,7 +239,7 @@ def build_messages(
                     seq,
                     quats,
                     omega,
-                    run.q_d[lo:hi],
+                    py(run.q_d[lo:hi]),
                     vec(cc.OUT_E_R),
                     vec(cc.OUT_E_OMEGA),
                     py(out[:, cc.OUT_PSI]),
