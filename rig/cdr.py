@@ -169,7 +169,7 @@ class Layout:
             tail_rows[i, : len(t)] = np.frombuffer(t, dtype=np.uint8)
         lengths = self.prefix + tail_len[codes]
         starts = np.cumsum(lengths) - lengths
-        kernels = _kernels() if fast else None
+        kernels = numba_kernels() if fast else None
         if kernels is not None:
             return kernels.with_tails(fixed, tail_rows, tail_len, codes), starts, lengths
         width = self.prefix + tail_rows.shape[1]
@@ -190,7 +190,7 @@ class Layout:
         ends = np.asarray(ends, dtype=np.int64)
         n = starts.size
         size = ends - starts
-        kernels = _kernels() if fast else None
+        kernels = numba_kernels() if fast else None
         if n == 0:
             cols: dict[str, Any] = {
                 f.name: np.zeros((0, f.count) if f.count else 0) for f in self.fields
@@ -271,7 +271,7 @@ class Layout:
         return out
 
 
-class _Kernels:
+class Kernels:
     """rig.chunkjit's kernels, for :meth:`Layout.decode_columns` and
     :meth:`Layout.encode_columns`."""
 
@@ -292,14 +292,14 @@ class _Kernels:
         return a
 
 
-_KERNELS: list[_Kernels | None] = []
+_KERNELS: list[Kernels | None] = []
 
 
-def _kernels() -> _Kernels | None:
+def numba_kernels() -> Kernels | None:
     """The numba gathers, None without numba (imported once, when first asked for)."""
     if not _KERNELS:
         try:
-            _KERNELS.append(_Kernels())
+            _KERNELS.append(Kernels())
         except ImportError:
             _KERNELS.append(None)
     return _KERNELS[0]

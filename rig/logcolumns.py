@@ -17,12 +17,13 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from itertools import repeat
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from rig.cdr import layout_for_schema
+from rig.cdr import layout_for_schema, numba_kernels
 from rig.logio import (
     _CHUNK,
     _MAGIC,
@@ -241,6 +242,18 @@ _Plan = tuple[
 ]
 
 
+class _Batch:
+    """Chunks decoded together (about _BATCH_BYTES of them, decompressed): their compressed
+    frames (compression, data, uncompressed size), numbers in the file, and per topic the
+    message index entries of each (its position in the batch, the entries)."""
+
+    def __init__(self, topics: tuple[str, ...]) -> None:
+        self.frames: list[tuple[str, Any, int]] = []
+        self.chunks: list[int] = []
+        self.index: dict[str, list[tuple[int, bytes]]] = {t: [] for t in topics}
+        self.held = 0
+
+
 def _column_plan(path: Path) -> _Plan | None:
     """The log's plan (:func:`_plan`) if every chunk has trusted message indexes, else None."""
     try:
@@ -301,19 +314,14 @@ def read_columns(
     recs: dict[str, list[Any]] = {t: [] for t in topics}
     parts: dict[str, list[dict[str, Any]]] = {t: [] for t in topics}  # CDR columns, by batch
     lengths = np.arange(1, 9)
-    frames: list[tuple[str, Any, int]] = []  # the batch's chunks, compressed (see decode_batch)
-    batch_chunk: list[int] = []
-    # per topic: (position in the batch, the chunk's message index entries for it)
-    batch_index: dict[str, list[tuple[int, bytes]]] = {t: [] for t in topics}
 
-    def decode_batch() -> bool:
-        batch = _decompress_many(frames)
-        big = b"".join(batch)
-        sizes = np.array([len(x) for x in batch], dtype=np.int64)
+    def decode_batch(batch: _Batch, raws: list[Any]) -> bool:
+        big = b"".join(raws)
+        sizes = np.array([len(x) for x in raws], dtype=np.int64)
         bases = np.concatenate(([0], np.cumsum(sizes)[:-1]))
         data = np.frombuffer(big, dtype=np.uint8)
         view = memoryview(big)
-        for topic, items in batch_index.items():
+        for topic, items in batch.index.items():
             if not items:
                 continue
             where = [c for c, _ix in items]
@@ -325,7 +333,12 @@ def read_columns(
             start = base + offsets
             if bool((offsets < 0).any()) or bool((start + _MSG_DATA > limit).any()):
                 return False
-            size = data[start[:, None] + lengths].view("<u8")[:, 0].astype(np.int64)
+            # each message record's length (its 8 bytes after the opcode; inside, as checked)
+            if kernels is not None:
+                words = kernels.rows(kernels.readonly(data), start + 1, 8)
+            else:
+                words = data[start[:, None] + lengths]
+            size = words.view("<u8")[:, 0].astype(np.int64)
             end = start + 9 + size
             if bool((size < _MSG.size).any()) or bool((end > limit).any()):
                 return False
@@ -337,17 +350,15 @@ def read_columns(
                 )
             else:
                 recs[topic].extend(decode[topic](join(data, view, start + _MSG_DATA, end)))
-            chunk_no = np.repeat(np.array(batch_chunk, dtype=np.int64)[where], counts)
+            chunk_no = np.repeat(np.array(batch.chunks, dtype=np.int64)[where], counts)
             keys[topic].append((chunk_no << 40) + offsets)
             stamps[topic].append(entry[:, 0].astype(np.int64))
-            items.clear()
-        frames.clear()
-        batch_chunk.clear()
         return True
 
     join = _joiner() if compiled else _join_py
+    kernels = numba_kernels() if compiled else None
     whole = memoryview(buf)  # (slices of it copy nothing)
-    held = 0
+    batches = [_Batch(topics)]
     for ci, (a, b, indexes, _trusted) in enumerate(chunks):
         _start, _end, usize, _crc = _CHUNK.unpack_from(buf, a)
         kind, off = _string(buf, a + _CHUNK.size)
@@ -358,20 +369,27 @@ def read_columns(
         mine = [(want[cid], ia, ib) for cid, ia, ib in indexes if cid in want and ib > ia]
         if not mine:
             continue
-        pos = len(frames)
-        frames.append((kind, whole[off : off + rlen], usize))
-        batch_chunk.append(ci)
+        if batches[-1].held >= _BATCH_BYTES:
+            batches.append(_Batch(topics))
+        batch = batches[-1]
+        pos = len(batch.frames)
+        batch.frames.append((kind, whole[off : off + rlen], usize))
+        batch.chunks.append(ci)
         for topic, ia, ib in mine:
             if (ib - ia) % 16:
                 return None
-            batch_index[topic].append((pos, buf[ia:ib]))
-        held += usize
-        if held >= _BATCH_BYTES:
-            if not decode_batch():
+            batch.index[topic].append((pos, buf[ia:ib]))
+        batch.held += usize
+    # Each batch decoded while the next one is decompressed (zstandard releases the GIL).
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-unzstd") as worker:
+        coming = worker.submit(_decompress_many, batches[0].frames)
+        for i, batch in enumerate(batches):
+            raws = coming.result()
+            if i + 1 < len(batches):
+                coming = worker.submit(_decompress_many, batches[i + 1].frames)
+            if batch.frames and not decode_batch(batch, raws):
+                coming.cancel()
                 return None
-            held = 0
-    if frames and not decode_batch():
-        return None
     # per topic: keys, times, records, CDR columns
     ordered: dict[str, tuple[Any, Any, Any, dict[str, Any] | None]] = {}
     for t in topics:
