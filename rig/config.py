@@ -397,7 +397,9 @@ def to_dict(cfg: RigConfig) -> dict[str, Any]:
     return out
 
 
-def config_hash(cfg: RigConfig) -> str:
-    """A short stable hash of the resolved configuration."""
-    blob = json.dumps(to_dict(cfg), sort_keys=True, separators=(",", ":")).encode()
+def config_hash(cfg: RigConfig, resolved: dict[str, Any] | None = None) -> str:
+    """A short stable hash of the resolved configuration (``resolved``: its ``to_dict``, if
+    taken already)."""
+    data = to_dict(cfg) if resolved is None else resolved
+    blob = json.dumps(data, sort_keys=True, separators=(",", ":")).encode()
     return hashlib.sha256(blob).hexdigest()[:16]

@@ -94,33 +94,52 @@ def default_log_path(cfg: RigConfig, kind: str) -> Path:
 _MODULES = {"eclipse-zenoh": "zenoh", "python-can": "can"}
 
 
-def _git_revision() -> str:
-    """The source tree's git revision (and "+dirty"), or "" outside a checkout."""
+def git_revision_started() -> Callable[[], str]:
+    """Start the git call that :func:`_git_revision` makes; the function returned waits for
+    it and gives the revision (a re-run reads its log meanwhile: the call takes 8-13 ms)."""
     import subprocess
 
     root = Path(__file__).resolve().parent.parent
     try:
         # One git: "# branch.oid <sha>" (or "(initial)"), then a line per changed tracked file.
-        out = subprocess.run(
+        proc = subprocess.Popen(
             ["git", "-C", str(root), "status", "--porcelain=v2", "--branch", "-uno"],
-            capture_output=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
             text=True,
-            timeout=5,
-        ).stdout
-    except (OSError, subprocess.SubprocessError):
-        return ""
-    rev, dirty = "", False
-    for line in out.splitlines():
-        if line.startswith("# branch.oid "):
-            rev = line.split()[2]
-            rev = "" if rev == "(initial)" else rev
-        elif line and not line.startswith("#"):
-            dirty = True
-    return f"{rev}{'+dirty' if dirty and rev else ''}"
+        )
+    except OSError:
+        return lambda: ""
+
+    def revision() -> str:
+        try:
+            out, _err = proc.communicate(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+            return ""
+        rev, dirty = "", False
+        for line in out.splitlines():
+            if line.startswith("# branch.oid "):
+                rev = line.split()[2]
+                rev = "" if rev == "(initial)" else rev
+            elif line and not line.startswith("#"):
+                dirty = True
+        return f"{rev}{'+dirty' if dirty and rev else ''}"
+
+    return revision
 
 
-def log_metadata(cfg: RigConfig, mode: str) -> dict[str, dict[str, str]]:
-    """What every log says about where it came from: versions, revision, configuration."""
+def _git_revision() -> str:
+    """The source tree's git revision (and "+dirty"), or "" outside a checkout."""
+    return git_revision_started()()
+
+
+def log_metadata(
+    cfg: RigConfig, mode: str, revision: Callable[[], str] | None = None
+) -> dict[str, dict[str, str]]:
+    """What every log says about where it came from: versions, revision, configuration.
+    ``revision``: the git revision's, from :func:`git_revision_started` (default: asked now)."""
     import json
     import platform
     from importlib import metadata as md
@@ -139,13 +158,14 @@ def log_metadata(cfg: RigConfig, mode: str) -> dict[str, dict[str, str]]:
         except md.PackageNotFoundError:
             return ""
 
+    resolved = to_dict(cfg)  # (3 ms; once, not three times)
     return {
         "flowrig": {
             "version": __version__,
-            "git_revision": _git_revision(),
+            "git_revision": _git_revision() if revision is None else revision(),
             "mode": mode,
             "rig_id": cfg.rig.id,
-            "config_hash": config_hash(cfg),
+            "config_hash": config_hash(cfg, resolved),
             "time_base": "sim" if mode in ("lockstep", "rerun") else "epoch",
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         },
@@ -164,8 +184,8 @@ def log_metadata(cfg: RigConfig, mode: str) -> dict[str, dict[str, str]]:
                 )
             },
         },
-        "plant": {k: json.dumps(v) for k, v in to_dict(cfg)["plant"].items()},
-        "config": {"json": json.dumps(to_dict(cfg), sort_keys=True)},
+        "plant": {k: json.dumps(v) for k, v in resolved["plant"].items()},
+        "config": {"json": json.dumps(resolved, sort_keys=True)},
     }
 
 

@@ -1274,13 +1274,19 @@ def _compiled_rerun_body(
 ) -> RerunResult | None:
     import numpy as np
 
+    from rig.dryrun import git_revision_started
+
+    # The new log's git revision is asked for now, and read when the log is written.
+    revision = None if out is None else git_revision_started()
     try:
         run = compiled_run(path, cfg, full=out is not None)
     except (ValueError, TypeError, OverflowError):
         # A log the columns cannot hold (a seq beyond int64, a mode the supervisor does not
         # know, a command the loop refuses): the reference path raises what it raises.
-        return None
+        run = None
     if run is None:
+        if revision is not None:
+            revision()  # (its process reaped)
         return None
     cmd, logged, dt = run.cmd, run.logged, run.dt
     m = len(cmd)
@@ -1290,7 +1296,7 @@ def _compiled_rerun_body(
     if out is not None:
         from rig.rerun_log import write_log
 
-        write_log(run, cfg, out)
+        write_log(run, cfg, out, revision)
     same = bool((cmd[:n] == logged[:n]).all())
     diffs = None if same else np.abs(cmd[:n] - logged[:n]).max(axis=1).tolist()
     return _result(

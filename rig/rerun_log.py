@@ -22,6 +22,7 @@ tests/test_rerun_log.py compares these logs with the Python re-run's, message fo
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from itertools import accumulate, repeat
 from pathlib import Path
 from typing import Any
@@ -595,9 +596,11 @@ def _stats(run: KernelRun, cfg: RigConfig, dst: _Out, lo: int, hi: int) -> None:
 BLOCK_TICKS = 1 << 16
 
 
-def write_log(run: KernelRun, cfg: RigConfig, path: Path) -> None:
+def write_log(
+    run: KernelRun, cfg: RigConfig, path: Path, revision: Callable[[], str] | None = None
+) -> None:
     """Write the re-run's log at ``path`` (as ``open_sink(cfg, path, "rerun")`` would), a
-    block of ticks at a time."""
+    block of ticks at a time; ``revision``: its git revision's (dryrun.git_revision_started)."""
     from rig.dryrun import _attachments, log_metadata
 
     assert run.imu is not None
@@ -607,7 +610,7 @@ def write_log(run: KernelRun, cfg: RigConfig, path: Path) -> None:
             rec = Recorder(
                 path,
                 chunk_size=cfg.log.chunk_size_bytes,
-                metadata=log_metadata(cfg, "rerun"),
+                metadata=log_metadata(cfg, "rerun", revision),
                 attachments=_attachments(cfg),
                 tf_rate_hz=cfg.log.tf_rate_hz,
                 encoding=cfg.log.encoding,
