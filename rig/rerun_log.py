@@ -591,6 +591,12 @@ def _stats(run: KernelRun, cfg: RigConfig, dst: _Out, lo: int, hi: int) -> None:
     dst.add(datas, run.t_ns[at], (at + 1) * SLOTS + SLOT_LOOP)
 
 
+# A block of fewer ticks is built here alone: forking this process (a few hundred MB) and
+# the pages it then copies cost more than the child's half of the work. Blocks of a 10 s log
+# (8000 ticks) took 29-37 ms so against 41-60 with the child; of a 60 s log (48000), 275-285
+# against 244-284.
+FORK_TICKS = 1 << 15
+
 # Ticks built and written together: about 160 MB of messages at a time (82 s at 800 Hz), so
 # that the memory a re-run needs besides the log's columns does not grow with the log.
 BLOCK_TICKS = 1 << 16
@@ -672,8 +678,13 @@ class _Columns:
 
 def _block(run: KernelRun, cfg: RigConfig, lo: int, hi: int) -> tuple[Any, Payloads, Any]:
     """Ticks lo to hi - 1's messages in log order: (kind of each, payloads, log times)."""
-    child = _Builder(run, cfg, lo, hi)
     cols = _Columns()
+    if hi - lo < FORK_TICKS:
+        buf = cols.joined(build_messages(run, cfg, None, lo, hi), 0)
+        order = np.argsort(_cat(cols.keys), kind="stable")
+        payloads = Payloads(buf, _cat(cols.starts)[order], _cat(cols.lengths)[order])
+        return _cat(cols.kinds)[order], payloads, _cat(cols.times)[order]
+    child = _Builder(run, cfg, lo, hi)
     try:
         others = tuple(t for t in _KIND if t not in _CHILD_TOPICS)
         buf = cols.joined(build_messages(run, cfg, others, lo, hi), 0)  # while the child works

@@ -9,6 +9,7 @@ import asyncio
 import math
 import random
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -189,16 +190,52 @@ async def test_commands_applied_mid_run(commanded: Path, tmp_path: Path) -> None
     assert res.engine == "compiled" and res.identical and res.max_abs_thrust_diff_N == 0.0
 
 
-async def test_logged_commands_without_the_forked_decoder(
+@pytest.fixture(scope="module")
+def rough_json(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The rough run logged with log.encoding = "json"."""
+    sc = scenario_from_dict(ROUGH, RigConfig())
+    cfg = replace(sc.config, log=replace(sc.config.log, encoding="json"))
+    log = tmp_path_factory.mktemp("compiled_json") / "rough.mcap"
+    asyncio.run(run_lockstep(cfg, sc.duration_s, log, scenario=replace(sc, config=cfg)))
+    return log
+
+
+async def test_a_cdr_log_s_commands_are_read_without_a_fork(
     rough: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """The control channel is decoded in a forked child; without fork, or when the child
-    dies, the parent decodes it itself and the result is the same."""
+    import os
+
+    assert logged_config(rough).log.encoding == "cdr"
+
+    def no_fork() -> int:
+        raise AssertionError("forked")
+
+    monkeypatch.setattr(os, "fork", no_fork)
+    got = await rerun(rough, None)
+    assert got.engine == "compiled" and got.identical
+
+
+async def test_logged_commands_without_the_forked_decoder(
+    rough_json: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A JSON log's control channel is decoded in a forked child; without fork, or when the
+    child dies, the parent decodes it itself and the result is the same."""
     import os
 
     import rig.replay as rp
 
+    rough = rough_json
+    forks = []
+    real_fork = os.fork
+
+    def counted() -> int:
+        forks.append(1)
+        return real_fork()
+
+    monkeypatch.setattr(os, "fork", counted)
     want = await rerun(rough, None)
+    assert forks == [1] and want.engine == "compiled"
+    monkeypatch.undo()
 
     def no_fork() -> int:
         raise OSError("no fork here")
