@@ -176,10 +176,19 @@ def bench_rerun_and_report(log: Path) -> list[str]:
         ("new log, Python", dict(out=long_new, compiled=False)),
     )
     for label, kw in long_runs:
-        r = asyncio.run(rerun(long, **kw))
+        # the compiled ones (about a second each) three times: the median, and the range
+        repeats = 1 if kw.get("compiled") is False else 3
+        got = [asyncio.run(rerun(long, **kw)) for _ in range(repeats)]
+        r = sorted(got, key=lambda x: x.realtime_factor)[len(got) // 2]
+        spread = (
+            f"  (median of {repeats}: {min(x.realtime_factor for x in got):.1f}"
+            f"-{max(x.realtime_factor for x in got):.1f}x)"
+            if repeats > 1
+            else ""
+        )
         out.append(
             f"re-run of a 60 s log, {label:<28} {r.realtime_factor:6.1f}x real time"
-            f"  {r.wall_s / r.ticks * 1e6:6.1f} us/tick  engine {r.engine:<8} (target 50x)"
+            f"  {r.wall_s / r.ticks * 1e6:6.1f} us/tick  engine {r.engine:<8} (target 50x)" + spread
         )
     # What the kernel's module costs a fresh process to load (numba and its cached kernels):
     # `rig replay --rerun --no-log` pays it once, outside the re-run's own wall time.
