@@ -31,7 +31,6 @@ import numpy as np
 
 from rig.cdr import LAYOUTS
 from rig.config import RigConfig
-from rig.forked import Forked
 from rig.iosink import _wire_class
 from rig.logio import LogError
 from rig.messages import (
@@ -113,15 +112,6 @@ class _Out:
         return sum(len(x) for x in self.lengths)
 
 
-class _Packed:
-    """Messages of several topics whose payloads lie in one buffer (the forked builder's
-    file): per topic, the payloads' offsets in ``buf`` and lengths, log times and keys."""
-
-    def __init__(self, buf: Any) -> None:
-        self.buf = buf
-        self.topics: dict[str, tuple[Any, Any, Any, Any]] = {}
-
-
 class _Joined:
     """Payloads in one buffer, one after another, with their lengths (a CDR topic's)."""
 
@@ -153,11 +143,6 @@ def _same(a: Any) -> Any:
 
 def _tolist(a: Any) -> Any:
     return a.tolist()
-
-
-# The topics built in a forked child while this process builds the others (about half the
-# numbers each); see write_log.
-_CHILD_TOPICS = (ControlMsg.TOPIC, WindMsg.TOPIC)
 
 
 def build_messages(
@@ -331,68 +316,8 @@ def build_messages(
 _I64 = np.dtype("<i8")
 
 
-class _Builder:
-    """:func:`build_messages` of :data:`_CHILD_TOPICS` in a forked child (rig.forked), which
-    hands back the payloads, log times and keys. If there is no fork, or the child fails,
-    :meth:`result` builds them here."""
-
-    def __init__(self, run: KernelRun, cfg: RigConfig, lo: int, hi: int) -> None:
-        self.run, self.cfg, self.lo, self.hi = run, cfg, lo, hi
-        self._child = Forked(lambda: _pack(build_messages(run, cfg, _CHILD_TOPICS, lo, hi)))
-
-    def result(self) -> _Packed | dict[str, _Out]:
-        got = self._child.result(_unpack)
-        if got is None:  # no child, or it failed: build them here
-            return build_messages(self.run, self.cfg, _CHILD_TOPICS, self.lo, self.hi)
-        return got
-
-    def close(self) -> None:
-        self._child.close()
-
-
 def _cat(parts: list[Any]) -> Any:
     return np.concatenate(parts) if parts else np.zeros(0, _I64)
-
-
-def _pack(got: dict[str, _Out]) -> bytes:
-    """The child's messages as bytes: per topic of _CHILD_TOPICS, (count, lengths, log times,
-    keys) as int64, then the payloads."""
-    parts: list[Any] = []
-    for topic in _CHILD_TOPICS:
-        o = got[topic]
-        lengths = _cat(o.lengths)
-        parts += [
-            np.array([len(lengths)], dtype=_I64).tobytes(),
-            lengths.astype(_I64).tobytes(),
-            _cat(o.t_ns).astype(_I64).tobytes(),
-            _cat(o.keys).astype(_I64).tobytes(),
-            *o.pieces,
-        ]
-    return b"".join(parts)
-
-
-def _unpack(view: memoryview) -> _Packed | None:
-    """The inverse of :func:`_pack` (the payloads stay in ``view``); None if incomplete."""
-    got = _Packed(view)
-    pos = 0
-    for topic in _CHILD_TOPICS:
-        if pos + 8 > len(view):
-            return None
-        n = int(np.frombuffer(view, _I64, 1, pos)[0])
-        pos += 8
-        if n < 0 or pos + 24 * n > len(view):
-            return None
-        lengths = np.frombuffer(view, _I64, n, pos)
-        t = np.frombuffer(view, _I64, n, pos + 8 * n)
-        k = np.frombuffer(view, _I64, n, pos + 16 * n)
-        pos += 24 * n
-        total = int(lengths.sum())
-        if (lengths < 0).any() or pos + total > len(view):
-            return None
-        starts = pos + np.cumsum(lengths) - lengths
-        got.topics[topic] = (starts, lengths.copy(), t.copy(), k.copy())
-        pos += total
-    return got if pos == len(view) else None
 
 
 def _pick(topic: Any, name: str, sel: Any, cdr: bool) -> Any:
@@ -591,12 +516,6 @@ def _stats(run: KernelRun, cfg: RigConfig, dst: _Out, lo: int, hi: int) -> None:
     dst.add(datas, run.t_ns[at], (at + 1) * SLOTS + SLOT_LOOP)
 
 
-# A block of fewer ticks is built here alone: forking this process (a few hundred MB) and
-# the pages it then copies cost more than the child's half of the work. Blocks of a 10 s log
-# (8000 ticks) took 29-37 ms so against 41-60 with the child; of a 60 s log (48000), 275-285
-# against 244-284.
-FORK_TICKS = 1 << 15
-
 # Ticks built and written together: about 160 MB of messages at a time (82 s at 800 Hz), so
 # that the memory a re-run needs besides the log's columns does not grow with the log.
 BLOCK_TICKS = 1 << 16
@@ -642,28 +561,18 @@ def write_log(
 
 
 class _Columns:
-    """Per message of a block: its kind, where its payload is (which buffer, offset, length),
-    its log time and order key; gathered a topic at a time."""
+    """Per message of a block: its kind, where its payload is (offset, length), its log time
+    and order key; gathered a topic at a time."""
 
     def __init__(self) -> None:
         self.kinds: list[Any] = []
-        self.src: list[Any] = []
         self.starts: list[Any] = []
         self.lengths: list[Any] = []
         self.times: list[Any] = []
         self.keys: list[Any] = []
 
-    def add(self, topic: str, src: int, starts: Any, lengths: Any, t_ns: Any, keys: Any) -> None:
-        n = len(lengths)
-        self.kinds.append(np.full(n, _KIND[topic], dtype=np.int64))
-        self.src.append(np.full(n, src, dtype=np.uint8))
-        self.starts.append(starts)
-        self.lengths.append(lengths)
-        self.times.append(t_ns)
-        self.keys.append(keys)
-
-    def joined(self, got: dict[str, _Out], src: int) -> bytes:
-        """The payloads of ``got`` in one buffer (buffer ``src``), their columns added."""
+    def joined(self, got: dict[str, _Out]) -> bytes:
+        """The payloads of ``got`` in one buffer, their columns added."""
         pieces: list[Any] = []
         end = 0
         for topic, o in got.items():
@@ -671,40 +580,26 @@ class _Columns:
                 continue
             pieces.extend(o.pieces)
             size = _cat(o.lengths)
-            self.add(topic, src, end + np.cumsum(size) - size, size, _cat(o.t_ns), _cat(o.keys))
+            self.kinds.append(np.full(len(size), _KIND[topic], dtype=np.int64))
+            self.starts.append(end + np.cumsum(size) - size)
+            self.lengths.append(size)
+            self.times.append(_cat(o.t_ns))
+            self.keys.append(_cat(o.keys))
             end += int(size.sum())
         return b"".join(pieces)
 
 
 def _block(run: KernelRun, cfg: RigConfig, lo: int, hi: int) -> tuple[Any, Payloads, Any]:
-    """Ticks lo to hi - 1's messages in log order: (kind of each, payloads, log times)."""
+    """Ticks lo to hi - 1's messages in log order: (kind of each, payloads, log times).
+
+    All are built in this process. A forked child built the control and wind messages until
+    their encoders were numba's: then a 60 s log's block (48000 ticks, 6 alternating builds)
+    took 194-304 ms here (median 200) and 214-235 with the child (median 218), whose fork and
+    copied pages cost more than its share."""
     cols = _Columns()
-    if hi - lo < FORK_TICKS:
-        buf = cols.joined(build_messages(run, cfg, None, lo, hi), 0)
-        order = np.argsort(_cat(cols.keys), kind="stable")
-        payloads = Payloads(buf, _cat(cols.starts)[order], _cat(cols.lengths)[order])
-        return _cat(cols.kinds)[order], payloads, _cat(cols.times)[order]
-    child = _Builder(run, cfg, lo, hi)
-    try:
-        others = tuple(t for t in _KIND if t not in _CHILD_TOPICS)
-        buf = cols.joined(build_messages(run, cfg, others, lo, hi), 0)  # while the child works
-        theirs = child.result()
-    finally:
-        child.close()
-    if isinstance(theirs, _Packed):  # the child's payloads stay in its mapped file
-        second = theirs.buf
-        for topic, (at, size, t, k) in theirs.topics.items():
-            cols.add(topic, 1, at, size, t, k)
-    else:  # built here
-        second = cols.joined(theirs, 1)
+    buf = cols.joined(build_messages(run, cfg, None, lo, hi))
     order = np.argsort(_cat(cols.keys), kind="stable")
-    payloads = Payloads(
-        buf,
-        _cat(cols.starts)[order],
-        _cat(cols.lengths)[order],
-        second=second,
-        in_second=_cat(cols.src)[order] != 0,
-    )
+    payloads = Payloads(buf, _cat(cols.starts)[order], _cat(cols.lengths)[order])
     return _cat(cols.kinds)[order], payloads, _cat(cols.times)[order]
 
 

@@ -104,61 +104,19 @@ async def test_other_tf_rates(rough: Path, tmp_path: Path, rate: str) -> None:
         assert n_state / 3 < n_tf < n_state / 2
 
 
-@pytest.mark.parametrize("how", ["forked", "no fork", "the child fails"])
-async def test_without_the_forked_builder(
-    rough: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, how: str
-) -> None:
-    """The control and wind messages of a long block are built in a forked child (here every
-    block is long); without fork, or when the child fails, this process builds them, and the
-    log is the same."""
-    import os
-
-    import rig.rerun_log
-
-    ref = await rerun(rough, tmp_path / "ref.mcap", compiled=False)
-    monkeypatch.setattr(rig.rerun_log, "FORK_TICKS", 0)
-    forks = []
-    real_fork = os.fork
-    if how == "forked":
-
-        def counted() -> int:
-            forks.append(1)
-            return real_fork()
-
-        monkeypatch.setattr(os, "fork", counted)
-    elif how == "no fork":
-
-        def no_fork() -> int:
-            raise OSError("no fork here")
-
-        monkeypatch.setattr(os, "fork", no_fork)  # rig.forked forks
-    else:
-
-        def broken(got: Any) -> bytes:
-            raise RuntimeError("the child's build failed")
-
-        monkeypatch.setattr(rig.rerun_log, "_pack", broken)  # in the child: it exits 1
-    got = await rerun(rough, tmp_path / "new.mcap")
-    assert (ref.engine, got.engine) == ("python", "compiled")
-    _same_log(tmp_path / "ref.mcap", tmp_path / "new.mcap")
-    assert forks == ([1] if how == "forked" else [])
-
-
-async def test_a_short_block_is_built_without_a_fork(
+async def test_a_cdr_log_re_runs_into_a_new_log_without_a_fork(
     rough: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    """The new log is built in this process: a fork of it costs more than the work it would
+    take over (rig.rerun_log._block)."""
     import os
-
-    import rig.rerun_log
-
-    assert rig.rerun_log.FORK_TICKS > 1.7 * 800  # the rough log's ticks
 
     def no_fork() -> int:
         raise AssertionError("forked")
 
     monkeypatch.setattr(os, "fork", no_fork)
     got = await rerun(rough, tmp_path / "new.mcap")
-    assert got.engine == "compiled"
+    assert got.engine == "compiled" and got.log == str(tmp_path / "new.mcap")
 
 
 async def test_commands_mid_run_and_calibration(commanded: Path, tmp_path: Path) -> None:  # noqa: F811
