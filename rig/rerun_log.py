@@ -459,6 +459,10 @@ def _events(run: KernelRun, dst: _Out, lo: int, hi: int) -> None:
     dst.add(datas, times, keys)
 
 
+# The loop statistics' window sums are taken in int64 below this bound (2^63), exact.
+INT64_SUMS_BELOW = 2**63
+
+
 def _stats(run: KernelRun, cfg: RigConfig, dst: _Out, lo: int, hi: int) -> None:
     """Loop statistics every STATS_EVERY ticks: :func:`rig.runtime.stats_message` of the
     aggregates LoopStats.record keeps (the periods between the ticked samples in integer ns,
@@ -475,20 +479,34 @@ def _stats(run: KernelRun, cfg: RigConfig, dst: _Out, lo: int, hi: int) -> None:
     window = loop.stats.window
     a = max(0, lo - window)  # the periods of the first message's window start here
     per = np.diff(run.t_ns[a:hi])
-    periods = per.tolist()  # Python ints: sums of squares stay exact
-    # Each window's sums from prefix sums (exact, Python ints), its max by one reduceat over
-    # (start, end) pairs (an end is the next pair's start or past it: the odd results).
-    s1 = list(accumulate(periods, initial=0))
-    s2 = list(accumulate((x * x for x in periods), initial=0))
     w_lo = np.maximum(0, at - window) - a
     w_hi = at - a
     full = w_hi > w_lo
-    w_max: list[Any] = [None] * len(at)
+    # Each window's sums and max (LoopStats keeps them in Python ints, exact): by reduceat
+    # over (start, end) pairs (an end is the next pair's start or past it: the odd results),
+    # in int64 where no window's sum of squares can reach 2^63; else from Python prefix sums.
+    n_msg = len(at)
+    w_sum: list[int] = [0] * n_msg
+    w_sq: list[int] = [0] * n_msg
+    w_max: list[Any] = [None] * n_msg
     if full.any():
         pairs = np.stack((w_lo[full], w_hi[full]), axis=1).reshape(-1)
-        maxima = np.maximum.reduceat(np.append(per, 0), pairs)[0::2].tolist()
-        for i, v in zip(np.flatnonzero(full).tolist(), maxima, strict=True):
-            w_max[i] = v
+        padded = np.append(per, 0)
+        where = np.flatnonzero(full).tolist()
+        biggest = int(np.abs(per).max()) if per.size else 0
+        if biggest**2 * window < INT64_SUMS_BELOW:
+            sums = np.add.reduceat(padded, pairs)[0::2].tolist()
+            squares = np.add.reduceat(padded * padded, pairs)[0::2].tolist()
+        else:  # a gap of over 0.1 s among a window of 800 periods
+            periods = per.tolist()
+            s1 = list(accumulate(periods, initial=0))
+            s2 = list(accumulate((x * x for x in periods), initial=0))
+            spans = list(zip(w_lo[full].tolist(), w_hi[full].tolist(), strict=True))
+            sums = [s1[v] - s1[u] for u, v in spans]
+            squares = [s2[v] - s2[u] for u, v in spans]
+        maxima = np.maximum.reduceat(padded, pairs)[0::2].tolist()
+        for i, v1, v2, mx in zip(where, sums, squares, maxima, strict=True):
+            w_sum[i], w_sq[i], w_max[i] = v1, v2, mx
     if run.missed is None:  # the whole log's, once
         seqs = np.asarray(run.imu.column("seq"), dtype=np.int64)
         gaps = seqs[1:] - seqs[:-1] - 1
@@ -502,8 +520,8 @@ def _stats(run: KernelRun, cfg: RigConfig, dst: _Out, lo: int, hi: int) -> None:
             ticks=j + 1,
             window=min(j + 1, window),
             n_periods=v - u,
-            period_sum_ns=s1[v] - s1[u],
-            period_sq_ns2=s2[v] - s2[u],
+            period_sum_ns=w_sum[i],
+            period_sq_ns2=w_sq[i],
             period_max_ns=w_max[i],
             latency_p50_ns=0,
             latency_max_ns=0,

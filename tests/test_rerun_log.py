@@ -299,14 +299,22 @@ def realtime_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return log
 
 
-@pytest.mark.parametrize("block", [None, 97])
+@pytest.mark.parametrize(("block", "sums"), [(None, "int64"), (97, "int64"), (None, "Python")])
 async def test_a_realtime_log(
-    realtime_log: Path, tmp_path: Path, block: int | None, monkeypatch: pytest.MonkeyPatch
+    realtime_log: Path,
+    tmp_path: Path,
+    block: int | None,
+    sums: str,
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
+    """A real-time log's new log is the Python re-run's: built whole, in blocks, and with the
+    statistics' window sums in Python ints (as after a gap of over 0.1 s), not int64."""
     import rig.rerun_log as rl
 
     if block is not None:
         monkeypatch.setattr(rl, "BLOCK_TICKS", block)
+    if sums == "Python":
+        monkeypatch.setattr(rl, "INT64_SUMS_BELOW", 0)
     ref = await rerun(realtime_log, tmp_path / "ref.mcap", compiled=False)
     got = await rerun(realtime_log, tmp_path / "new.mcap")
     assert (ref.engine, got.engine) == ("python", "compiled") and got.ticks > 1000
