@@ -24,6 +24,7 @@ import operator
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from itertools import chain, repeat
 from pathlib import Path
 from typing import Any
 
@@ -1137,20 +1138,17 @@ def _compiled_run(
 
     # Per tick: the mode as a kernel code (Mode() refuses an unknown one, as the reference).
     codes = {Mode.ACTIVE.value: cc.MODE_ACTIVE, Mode.ARMED.value: cc.MODE_ARMED}
-    modes: list[Any] = [mode_of[k] for k in runnable]
+    modes: list[Any] = mode_of if m == n_imu else [mode_of[k] for k in runnable]
     for name in set(modes):
         Mode(name)
-    mode_code[:] = [codes.get(x, cc.MODE_OTHER) for x in modes]
+    mode_code[:] = np.fromiter(map(codes.get, modes, repeat(cc.MODE_OTHER)), np.int64, m)
     # The ticks where the reference changes something between ticks: commands and degradation
     # (events), calibration, a new setpoint quaternion; and every tick of a setpoint other
     # than the level hold (its R_dᵀR products are numpy's, per tick).
     busy = set(events) | set(cals)
-    prev: tuple[Any, ...] | None = None
-    for k in runnable:
-        q = qd_of[k]
-        if q != prev:
-            busy.add(k)
-            prev = q
+    qs = qd_of if m == n_imu else [qd_of[k] for k in runnable]
+    changed = np.fromiter(map(operator.ne, qs, chain((None,), qs)), np.bool_, m)
+    busy.update(runnable[j] for j in np.flatnonzero(changed).tolist())
     segments: list[tuple[int, Any, Any]] = []
     current = vector()
     segments.append((0, *current))
