@@ -108,11 +108,18 @@ def test_a_live_runs_settle_time_counts_from_its_first_controlled_tick(
     windy_realtime: tuple[Path, dict[str, Any]],
 ) -> None:
     """The autopilot gives the controller the motors after the warm-up (about 1 s into the
-    session): the settle time counts from there (from 30 deg the stand settles in about
-    0.55 s), in the run's summary and in the report, whose times start there too."""
+    session): the settle time counts from there, in the run's summary and in the report, whose
+    times start there too. It is checked against the logged errors, not against how fast the
+    stand settled: on a starved machine a stall can push the error out of the band late (a
+    run here took 1.85 s where the stand settles in about 0.55 s)."""
     log, summary = windy_realtime
     run = load_run(log)
     assert run.t0_s > 0.5 and run.t_s[0] == 0.0
     rep = summarize(run)
-    assert 0.0 < summary["settle_time_s"] < 1.0
+    # From 30 deg, out of the 0.1 deg band at first; settled at the first tick back inside it
+    # after the last one outside, counted from the first controlled tick (t_s = 0).
+    outside = np.flatnonzero(run.error_deg > 0.1)
+    assert outside.size and outside[0] == 0 and outside[-1] + 1 < len(run.t_s), "never settled"
+    expected = float(run.t_s[outside[-1] + 1])
+    assert summary["settle_time_s"] == pytest.approx(expected, abs=1e-6)
     assert rep["settle_time_s"] == pytest.approx(summary["settle_time_s"], abs=1e-6)
