@@ -111,13 +111,17 @@ def git_revision_started() -> Callable[[], str]:
     except OSError:
         return lambda: ""
 
+    got: list[str] = []  # the answer, once read (a second call gives it again)
+
     def revision() -> str:
+        if got:
+            return got[0]
         try:
             out, _err = proc.communicate(timeout=5)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.communicate()
-            return ""
+            out = ""
         rev, dirty = "", False
         for line in out.splitlines():
             if line.startswith("# branch.oid "):
@@ -125,7 +129,8 @@ def git_revision_started() -> Callable[[], str]:
                 rev = "" if rev == "(initial)" else rev
             elif line and not line.startswith("#"):
                 dirty = True
-        return f"{rev}{'+dirty' if dirty and rev else ''}"
+        got.append(f"{rev}{'+dirty' if dirty and rev else ''}")
+        return got[0]
 
     return revision
 

@@ -992,8 +992,8 @@ def compiled_run(path: Path, cfg: RigConfig, *, full: bool) -> KernelRun | None:
     plan = _column_plan(path)
     if plan is None:
         return None
-    # CDR commands are columns read with the rest, in a few milliseconds; JSON ones are
-    # decoded by a forked child meanwhile (rig.cdr: they take longer than the kernel).
+    # A CDR log's commands are columns read with the rest; a JSON log's take longer to decode
+    # than the kernel takes to run, and a forked child decodes them meanwhile.
     cdr_commands = any(plan[1][cid] == "control" for cid in plan[3])
     child = None if cdr_commands else _CommandsChild(path, plan)
     try:
@@ -1263,28 +1263,30 @@ def _compiled_rerun(
 ) -> RerunResult | None:
     """The re-run's result from the compiled kernel (and its new log at ``out``, by
     rig.rerun_log), or None where it does not apply."""
-    with gc_paused():
-        return _compiled_rerun_body(path, cfg, wall0, out)
-
-
-def _compiled_rerun_body(
-    path: Path, cfg: RigConfig, wall0: float, out: Path | None
-) -> RerunResult | None:
-    import numpy as np
-
     from rig.dryrun import git_revision_started
 
     # The new log's git revision is asked for now, and read when the log is written.
     revision = None if out is None else git_revision_started()
     try:
+        with gc_paused():
+            return _compiled_result(path, cfg, wall0, out, revision)
+    finally:
+        if revision is not None:
+            revision()  # its process reaped, whatever happened
+
+
+def _compiled_result(
+    path: Path, cfg: RigConfig, wall0: float, out: Path | None, revision: Callable[[], str] | None
+) -> RerunResult | None:
+    import numpy as np
+
+    try:
         run = compiled_run(path, cfg, full=out is not None)
     except (ValueError, TypeError, OverflowError):
         # A log the columns cannot hold (a seq beyond int64, a mode the supervisor does not
         # know, a command the loop refuses): the reference path raises what it raises.
-        run = None
+        return None
     if run is None:
-        if revision is not None:
-            revision()  # (its process reaped)
         return None
     cmd, logged, dt = run.cmd, run.logged, run.dt
     m = len(cmd)

@@ -82,3 +82,20 @@ def test_git_revision_is_the_checkout_s() -> None:
         check=True,
     ).stdout.strip()
     assert _git_revision() == rev + ("+dirty" if dirty else "")
+
+
+async def test_a_rerun_s_new_log_names_the_checkout_s_revision(tmp_path: Path) -> None:
+    """The compiled re-run starts its git call first and reads it when it opens the new log
+    (rig.dryrun.git_revision_started): the log gets the revision every log gets."""
+    pytest.importorskip("numba")
+    from rig.dryrun import _git_revision, git_revision_started
+    from rig.replay import rerun
+
+    log, new = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    await run_lockstep(RigConfig(), 0.2, log)
+    got = await rerun(log, new)
+    assert got.engine == "compiled"
+    want = _git_revision()
+    assert read_metadata(new)["flowrig"]["git_revision"] == want
+    later = git_revision_started()
+    assert later() == later() == want  # read once, the same answer after
