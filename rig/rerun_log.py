@@ -12,7 +12,8 @@ and byte for byte, from the arrays of :func:`rig.replay.compiled_run`:
   ``OUT_*``), the logged values as the reference decodes them, the parameters in force;
 - the probe watch's events and the loop statistics from the Loop's and LoopStats' own code, run
   at the ticks where they change;
-- each message type encoded in one pass (the I/O process's msgspec structs), and the file
+- each message type encoded in one pass (CDR from columns by rig.cdr, JSON through the I/O
+  process's msgspec structs), and the file
   written by :meth:`rig.recorder.Recorder.write_batch`, which cuts the same chunks as the
   recorder and compresses them on every core.
 
