@@ -1,7 +1,7 @@
 """Work for the other core: a function run in a forked child, its bytes handed back.
 
-The re-runs (rig/replay.py, rig/rerun_log.py) have two cores and one process: a forked child
-decodes or builds one part of the work while the parent does the rest. The child writes its
+The compiled re-run of a JSON log (rig/replay.py) has two cores and one process: a forked
+child decodes the logged commands while the parent reads the rest. The child writes its
 bytes into a temporary file as soon as they are ready (through a pipe it would wait for the
 parent to read, which happens only once the parent's own part is done); the parent maps the
 file. Without fork, or when the child fails, :meth:`Forked.result` says so and the caller does

@@ -127,18 +127,21 @@ def _fields_of(decoder: Any, lay: Layout) -> tuple[str, ...]:
     return tuple(fields)
 
 
+def python_values(column: Any) -> list[Any]:
+    """A column (:meth:`_Topic.column`) as Python values: a list as it is, an (n, k) array as
+    n tuples, an (n,) array as n values."""
+    if isinstance(column, list):
+        return column
+    if column.ndim == 2:
+        return tuples_of(column)
+    out: list[Any] = column.tolist()
+    return out
+
+
 def _rows_of(cols: dict[str, Any], fields: tuple[str, ...]) -> list[Any]:
     """Named tuples of ``fields`` of a CDR topic's columns (tuples for the array fields)."""
     row = _row_class(fields)
-    lists: list[Any] = []
-    for name in fields:
-        v = cols[name]
-        if isinstance(v, list):
-            lists.append(v)
-        elif v.ndim == 2:
-            lists.append(tuples_of(v))
-        else:
-            lists.append(v.tolist())
+    lists = [python_values(cols[name]) for name in fields]
     # tuple.__new__ of each, in C (namedtuple's _make is Python: 2 us a row here)
     return list(map(tuple.__new__, repeat(row), zip(*lists, strict=True)))
 
@@ -319,7 +322,7 @@ def read_columns(
         big = b"".join(raws)
         sizes = np.array([len(x) for x in raws], dtype=np.int64)
         bases = np.concatenate(([0], np.cumsum(sizes)[:-1]))
-        data = np.frombuffer(big, dtype=np.uint8)
+        data = np.frombuffer(big, dtype=np.uint8)  # read-only, as the kernels take it
         view = memoryview(big)
         for topic, items in batch.index.items():
             if not items:
@@ -335,7 +338,7 @@ def read_columns(
                 return False
             # each message record's length (its 8 bytes after the opcode; inside, as checked)
             if kernels is not None:
-                words = kernels.rows(kernels.readonly(data), start + 1, 8)
+                words = kernels.rows(data, start + 1, 8)
             else:
                 words = data[start[:, None] + lengths]
             size = words.view("<u8")[:, 0].astype(np.int64)

@@ -52,8 +52,8 @@ from rig.logcolumns import (
     _Plan,
     _plan,
     _Topic,
+    python_values,
     read_columns,
-    tuples_of,
 )
 from rig.logio import (
     _CHUNK,
@@ -925,12 +925,7 @@ class _Ticks:
         v = self.column(name)
         if where is not None:
             v = v[where] if not isinstance(v, list) else [v[i] for i in np.flatnonzero(where)]
-        if isinstance(v, list):
-            return v
-        if v.ndim == 2:
-            return tuples_of(v)
-        out: list[Any] = v.tolist()
-        return out
+        return python_values(v)
 
 
 class _Capture:
