@@ -19,8 +19,8 @@ Measured side by side in one run, all at a 1 kHz step:
   per second (N x 4 per step) against the 5M/s target.
 
 Ratios are rotorpy's closed-loop step time (``Multirotor.step`` + ``SE3Control.update``) over
-ours, against the 100x target. Without numba (``pip install 'flowrig[fast]'``) the compiled
-figures are reported as not measured.
+ours, against the 100x target. Where numba cannot be imported (``pip install 'numba>=0.60'``)
+the compiled figures are reported as not measured.
 
 Set ``FLOWRIG_BENCH_ROTORPY=0`` to skip rotorpy (no venv is created then).
 """
@@ -217,7 +217,7 @@ def bench_compiled() -> tuple[list[str], float | None, float | None]:
         import numba
     except ImportError as err:
         return (
-            [f"compiled single stand: NOT MEASURED: {err} (pip install 'flowrig[fast]')"],
+            [f"compiled single stand: NOT MEASURED: {err} (pip install 'numba>=0.60')"],
             None,
             None,
         )

@@ -21,7 +21,7 @@ What the kernel does not reproduce (a zero quaternion, which the reference refus
 command, which the ESC driver refuses) stops it: it returns that
 tick's index and the caller re-runs the log on the reference path, which reports the error.
 
-numba is an optional dependency (the ``fast`` extra); without it importing this module raises
+numba is a dependency of flowrig; where it cannot be imported, importing this module raises
 :class:`CompiledUnavailable`, an ImportError, and the re-run uses the reference path.
 """
 
@@ -43,14 +43,15 @@ if TYPE_CHECKING:  # pragma: no cover
 
 
 class CompiledUnavailable(ImportError):
-    """The compiled re-run kernel needs numba: ``pip install 'flowrig[fast]'``."""
+    """The compiled re-run kernel needs numba (a dependency): ``pip install 'numba>=0.60'``."""
 
 
 try:
     from numba import njit
 except ImportError as _err:  # pragma: no cover - exercised only without numba
     raise CompiledUnavailable(
-        "control.compiled needs numba, an optional extra: pip install 'flowrig[fast]'"
+        "control.compiled needs numba, a dependency of flowrig that cannot be imported here: "
+        "pip install 'numba>=0.60'"
     ) from _err
 
 FloatArray = npt.NDArray[np.float64]

@@ -6,7 +6,7 @@ A chunk's records are each message's 33-byte head followed by its payload. Joini
 ``bytes.join`` costs about half a microsecond per piece, and a re-run's log has two pieces per
 message; the kernel copies them into one reused buffer at memory speed instead.
 
-numba is an optional dependency (the ``fast`` extra): without it importing this module raises
+numba is a dependency of flowrig: where it cannot be imported, importing this module raises
 ImportError and the recorder joins the pieces in Python, with the same bytes.
 """
 

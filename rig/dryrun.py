@@ -273,7 +273,7 @@ def stand_class(cfg: RigConfig) -> type[Stand]:
         where = f"{cfg.source}: " if cfg.source not in ("(defaults)", "(dict)") else ""
         raise ConfigError(
             f'{where}sim.plant_core: "compiled" needs numba, which {why}'.splitlines()[0],
-            hint='pip install -e ".[fast]", or set sim.plant_core = "python"',
+            hint='pip install "numba>=0.60", or set sim.plant_core = "python"',
         ) from err
     return CompiledStand
 

@@ -31,8 +31,8 @@ motor lag, rotors and plant step of ``Stand.advance`` in one kernel call (``_sta
 everything else (wind, commands, holding, sensors) the base class's; dry runs and the twin
 process use it with ``sim.plant_core = "compiled"`` (rig/dryrun.py ``build_stand``).
 
-numba is an optional dependency (``pip install 'flowrig[fast]'``): without it, importing this
-module raises :class:`FastCoreUnavailable`, an ImportError.
+numba is a dependency of flowrig; where it cannot be imported (a broken or partial install),
+importing this module raises :class:`FastCoreUnavailable`, an ImportError.
 """
 
 from __future__ import annotations
@@ -60,15 +60,15 @@ BoolArray = npt.NDArray[np.bool_]
 
 
 class FastCoreUnavailable(ImportError):
-    """The compiled core needs numba, an optional extra: ``pip install 'flowrig[fast]'``."""
+    """The compiled core needs numba (a dependency of flowrig): ``pip install 'numba>=0.60'``."""
 
 
 try:
     from numba import njit
 except ImportError as _err:  # pragma: no cover - exercised only without numba
     raise FastCoreUnavailable(
-        "sim.fast needs numba, an optional extra: pip install 'flowrig[fast]' "
-        "(or pip install -e '.[fast]' in a checkout)"
+        "sim.fast needs numba, a dependency of flowrig that cannot be imported here: "
+        "pip install 'numba>=0.60'"
     ) from _err
 
 from control.compiled import eq14_split, saturated_thrust  # noqa: E402  # numba kernels, so after numba

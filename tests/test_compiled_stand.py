@@ -282,6 +282,6 @@ def test_compiled_without_numba_is_a_config_error(
     lines = p.stderr.strip().splitlines()
     assert lines == [
         f'rig: error: {cfg}: sim.plant_core: "compiled" needs numba, which is not installed',
-        'rig: hint: pip install -e ".[fast]", or set sim.plant_core = "python"',
+        'rig: hint: pip install "numba>=0.60", or set sim.plant_core = "python"',
     ], p.stderr
     assert p.stdout == "" and not log.exists()

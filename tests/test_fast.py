@@ -296,7 +296,7 @@ def test_bad_inputs() -> None:
         f.set_state(rotor_speed_rad_s=[-1.0, 0.0, 0.0, 0.0])
 
 
-def test_without_numba_the_import_error_names_the_extra(repo: Path) -> None:
+def test_without_numba_the_import_error_says_how_to_install_it(repo: Path) -> None:
     code = (
         "import sys; sys.modules['numba'] = None\n"
         "try:\n"
@@ -308,4 +308,4 @@ def test_without_numba_the_import_error_names_the_extra(repo: Path) -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=repo
     )
     assert r.stdout.startswith("FastCoreUnavailable")
-    assert "flowrig[fast]" in r.stdout
+    assert "pip install 'numba>=0.60'" in r.stdout

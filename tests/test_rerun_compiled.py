@@ -124,7 +124,7 @@ def test_interp_is_the_feedforwards() -> None:
 def test_import_without_numba_is_an_import_error(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "numba", None)
     monkeypatch.delitem(sys.modules, "control.compiled")
-    with pytest.raises(ImportError, match="flowrig\\[fast\\]"):
+    with pytest.raises(ImportError, match="pip install 'numba>=0.60'"):
         import control.compiled  # noqa: F401
 
 
