@@ -5,6 +5,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import struct
+import subprocess
+import sys
+from pathlib import Path
 
 import can
 import pytest
@@ -175,6 +178,31 @@ def test_raw_command_fast_encode_is_bit_exact(
     assert decoded.msg == msg
     assert (decoded.source_node, decoded.transfer_id, decoded.priority) == (node, tid % 32, prio)
     assert decode_transfer_reference(fast).msg == msg
+
+
+@SETTINGS
+@given(msg=node_status, node=node_ids, tid=transfer_ids, prio=priorities)
+def test_node_status_fast_encode_is_bit_exact(
+    msg: NodeStatus, node: int, tid: int, prio: int
+) -> None:
+    fast = encode(msg, node, tid, prio)
+    assert frame_tuples(fast) == frame_tuples(encode_reference(msg, node, tid, prio))
+    assert decode_transfer_reference(fast).msg == msg
+
+
+def test_the_escs_node_status_is_encoded_without_the_library(repo: Path) -> None:
+    """The ESC driver sends a NodeStatus a second from the loop: the first one must not import
+    the dronecan package (0.3-0.6 s of DSDL compiling), which stalled a real-time run."""
+    code = (
+        "import sys\n"
+        "from drivers.dronecan.codec import NodeStatus, encode\n"
+        "encode(NodeStatus(uptime_sec=7), 10, 3)\n"
+        "print('dronecan' in sys.modules)\n"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=repo
+    )
+    assert r.stdout.strip() == "False"
 
 
 @SETTINGS

@@ -490,6 +490,13 @@ def _unpack_node_status(p: bytes | bytearray) -> NodeStatus:
     return NodeStatus(uptime, b >> 6, (b >> 3) & 0x7, b & 0x7, vendor)
 
 
+def pack_node_status(m: NodeStatus) -> bytes:
+    """The 7-byte payload: u32 uptime s, health:2 | mode:3 | sub_mode:3, u16 vendor code
+    (fields not checked: :func:`encode` checks them first)."""
+    b = ((m.health & 3) << 6) | ((m.mode & 7) << 3) | (m.sub_mode & 7)
+    return _NODE_STATUS.pack(m.uptime_sec, b, m.vendor_specific_status_code)
+
+
 _FAST_DECODERS: Final[dict[int, Callable[[bytes | bytearray], Message]]] = {
     RawCommand.DATA_TYPE_ID: _unpack_raw_command,
     EscStatus.DATA_TYPE_ID: _unpack_esc_status,
@@ -651,8 +658,10 @@ def encode(
     counter can be passed); ``priority`` 0..31 (default 16, libcanard "medium"). Returns
     29-bit extended frames of <= 8 bytes each, the last byte being the tail byte; payloads
     over 7 bytes are split with the transfer CRC prepended. RawCommand is packed by a fast
-    integer path; the other messages go through the ``dronecan`` library, which saturates
-    float fields: +-inf is sent as +-65504 (float16) or +-FLT_MAX (float32); NaN is kept.
+    integer path and NodeStatus by ``struct`` (the ESC driver sends one a second from the
+    loop, which must not wait on the library's import); the other messages go through the
+    ``dronecan`` library, which saturates float fields: +-inf is sent as +-65504 (float16)
+    or +-FLT_MAX (float32); NaN is kept.
 
     Raises ``ValueError`` for out-of-range values (node id, priority, cmd outside
     -8192..8191 or more than 20 entries, ...) and ``TypeError`` for non-integer ints.
@@ -664,6 +673,14 @@ def encode(
             _message_can_id(priority, RawCommand.DATA_TYPE_ID, source_node),
             _BASE_CRC[RawCommand.DATA_TYPE_ID],
             _pack_raw_command(cmd),
+            tid,
+        )
+    if isinstance(msg, NodeStatus):
+        _check_message(msg)
+        return _frames_from_payload(
+            _message_can_id(priority, NodeStatus.DATA_TYPE_ID, source_node),
+            _BASE_CRC[NodeStatus.DATA_TYPE_ID],
+            pack_node_status(msg),
             tid,
         )
     return encode_reference(msg, source_node, tid, priority)

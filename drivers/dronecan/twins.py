@@ -54,6 +54,7 @@ from drivers.dronecan.codec import (
     _frames_from_payload,
     _message_can_id,
     message_type,
+    pack_node_status,
 )
 from drivers.dronecan.drivers import ThrustCurve
 
@@ -77,7 +78,6 @@ _NODE_STATUS_PERIOD_NS: Final = 1_000_000_000
 _ESC_HEAD: Final = struct.Struct("<Ieee")
 _ESC_TAIL: Final = struct.Struct(">I")
 _AIR: Final = struct.Struct("<Bffeeee")
-_NODE_STATUS: Final = struct.Struct("<IBH")
 
 
 # --------------------------------------------------------------------------------------------
@@ -132,12 +132,6 @@ def pack_raw_air_data(m: RawAirData) -> bytes:
         _f16(m.static_air_temperature_K),
         _f16(m.pitot_temperature_K),
     )
-
-
-def pack_node_status(m: NodeStatus) -> bytes:
-    """The 7-byte payload: u32 uptime s, health:2 | mode:3 | sub_mode:3, u16 vendor code."""
-    b = ((m.health & 3) << 6) | ((m.mode & 7) << 3) | (m.sub_mode & 7)
-    return _NODE_STATUS.pack(m.uptime_sec, b, m.vendor_specific_status_code)
 
 
 def encode_esc_status(
