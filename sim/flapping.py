@@ -13,7 +13,6 @@ import math
 
 import numpy as np
 import numpy.typing as npt
-from scipy.optimize import brentq
 
 from sim.params import StandParams
 from sim.rotor import MU_MAX, FloatArray, RotorAero, rotor_aero, rotor_constants
@@ -103,6 +102,8 @@ def wind_speed_for_beta_max(
     ValueError
         If the amplitude is not reached below the model's validity limit μ = MU_MAX.
     """
+    from scipy.optimize import brentq  # here, not at the top: it costs a re-run 0.5 s to import
+
     target = beta_max_bound_rad(params) if beta_max_rad is None else beta_max_rad
     v_top = 0.999 * MU_MAX * _omega_rad_s(params, rpm) * params.rotor_radius_m
 

@@ -50,6 +50,7 @@ microseconds per frame; tests check them bit-exact against the library.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import operator
 import struct
@@ -58,9 +59,6 @@ from dataclasses import dataclass
 from typing import Any, ClassVar, Final, SupportsFloat, SupportsIndex, TypeAlias
 
 import can
-import dronecan
-from dronecan.transport import Frame as _LibFrame
-from dronecan.transport import Transfer as _LibTransfer
 
 from control.record import record
 
@@ -521,7 +519,17 @@ def decode_payload(data_type_id: int, payload: bytes | bytearray) -> Message:
 # --------------------------------------------------------------------------------------------
 
 
+@functools.cache
+def _library() -> Any:
+    """The ``dronecan`` package, imported on first use: importing it compiles its DSDL
+    definitions (about 0.3-0.6 s here), which a re-run, a report or a config check never need."""
+    import dronecan
+
+    return dronecan
+
+
 def _to_library(msg: Message) -> Any:
+    dronecan = _library()
     if isinstance(msg, RawCommand):
         return dronecan.uavcan.equipment.esc.RawCommand(cmd=list(msg.cmd))
     if isinstance(msg, EscStatus):
@@ -593,7 +601,7 @@ def encode_reference(
     """Same contract as :func:`encode`, serialised by the ``dronecan`` library."""
     tid = _check_header(source_node, transfer_id, priority)
     _check_message(msg)
-    transfer = _LibTransfer(
+    transfer = _library().transport.Transfer(
         transfer_id=tid,
         source_node_id=source_node,
         payload=_to_library(msg),
@@ -613,11 +621,12 @@ def decode_transfer_reference(frames: Sequence[can.Message]) -> Decoded:
     """
     if not frames:
         raise ValueError("no frames")
+    lib = _library().transport
     lib_frames = [
-        _LibFrame(message_id=f.arbitration_id, data=bytes(f.data), ts_monotonic=f.timestamp)
+        lib.Frame(message_id=f.arbitration_id, data=bytes(f.data), ts_monotonic=f.timestamp)
         for f in frames
     ]
-    transfer = _LibTransfer()
+    transfer = lib.Transfer()
     try:
         transfer.from_frames(lib_frames)
     except Exception as err:  # the library raises TransferError, ValueError, IndexError...
