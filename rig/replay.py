@@ -477,9 +477,10 @@ async def rerun(
     compiled: bool = True,
 ) -> RerunResult:
     """Re-run ``log``; see the module docstring. ``fast=False`` drives the full Loop (its
-    devices, asyncio and Loop.process) instead of :class:`_FastTick`: the same result. Without
-    a new log (``out`` None) and with numba installed, ``fast`` runs the compiled kernel
-    (:func:`_compiled_rerun`) where it applies, unless ``compiled`` is False."""
+    devices, asyncio and Loop.process) instead of :class:`_FastTick`: the same result. With or
+    without a new log, ``fast`` runs the compiled kernel (:func:`_compiled_rerun`) where it
+    applies (numba importable, a log its columns hold, at most 16 probes), unless ``compiled``
+    is False."""
     import time
 
     path = Path(log)
