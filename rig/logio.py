@@ -44,16 +44,38 @@ class LoggedMessage:
     data: dict[str, Any]
 
 
-def iter_messages(path: str | Path, topics: list[str] | None = None) -> Iterator[LoggedMessage]:
-    """Every message of the log (of ``topics``, if given) in file order, decoded from JSON (or
-    CDR, as if from JSON)."""
+def iter_messages(
+    path: str | Path,
+    topics: list[str] | None = None,
+    *,
+    start_ns: int | None = None,
+    skip: tuple[str, ...] = (),
+) -> Iterator[LoggedMessage]:
+    """Every message of the log (of ``topics``, if given; none whose topic starts with one of
+    ``skip``) in file order, decoded from JSON (or CDR, as if from JSON). With ``start_ns``,
+    from the first of them logged at or after it on (what comes before is not decoded)."""
     p = Path(path)
     if not p.is_file():
         raise LogError(f"{p}: no such log file")
     try:
-        yield from _fast_iter(p, topics)
+        yield from _fast_iter(p, topics, start_ns, skip)
     except _Unsupported:
-        yield from _iter(p, topics, seeking=is_complete(p))
+        yield from _from_start(_iter(p, topics, seeking=is_complete(p)), start_ns, skip)
+
+
+def _from_start(
+    it: Iterator[LoggedMessage], start_ns: int | None, skip: tuple[str, ...]
+) -> Iterator[LoggedMessage]:
+    """:func:`iter_messages`'s ``start_ns`` and ``skip`` over any reader's messages."""
+    start = -1 if start_ns is None else start_ns  # -1: started
+    for m in it:
+        if skip and m.topic.startswith(skip):
+            continue
+        if start >= 0:
+            if m.log_time_ns < start:
+                continue
+            start = -1
+        yield m
 
 
 def iter_messages_reference(
@@ -173,7 +195,9 @@ def _decompress_many(frames: list[tuple[str, Any, int]]) -> list[Any]:
     return [got[i] for i in range(len(got))]
 
 
-def _fast_iter(p: Path, topics: list[str] | None) -> Iterator[LoggedMessage]:
+def _fast_iter(
+    p: Path, topics: list[str] | None, start_ns: int | None = None, skip: tuple[str, ...] = ()
+) -> Iterator[LoggedMessage]:
     buf = p.read_bytes()
     if not buf.startswith(_MAGIC):
         raise LogError(f"{p}: not an MCAP file")
@@ -181,11 +205,13 @@ def _fast_iter(p: Path, topics: list[str] | None) -> Iterator[LoggedMessage]:
     # id -> (topic, its payloads' decoder); None: not wanted
     channels: dict[int, tuple[str, Any] | None] = {}
     schemas: dict[int, tuple[str, str, bytes]] = {}
+    start = -1 if start_ns is None else start_ns  # -1: started
 
     def handle(view: bytes | memoryview, op: int, a: int, b: int) -> Iterator[LoggedMessage]:
+        nonlocal start
         if op == _OP_CHANNEL:
             cid, sid, name, encoding = _channel_record(view, a)
-            wanted = want is None or name in want
+            wanted = (want is None or name in want) and not (skip and name.startswith(skip))
             channels[cid] = (
                 (name, payload_decoder(name, encoding, schemas.get(sid))) if wanted else None
             )
@@ -196,6 +222,10 @@ def _fast_iter(p: Path, topics: list[str] | None) -> Iterator[LoggedMessage]:
             cid, seq, log_time, _pub = _MSG.unpack_from(view, a)
             ch = channels.get(cid)
             if ch is not None:
+                if start >= 0:
+                    if log_time < start:
+                        return
+                    start = -1
                 yield LoggedMessage(ch[0], log_time, seq, ch[1](view[a + _MSG.size : b]))
 
     for op, a, b in _records(buf, len(_MAGIC), len(buf)):

@@ -14,6 +14,7 @@ import json
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,43 +36,48 @@ class PlaybackState:
 
 
 class Playback:
-    """Pace and publish the messages of a log; see the module docstring."""
+    """Pace and publish the messages of a log; see the module docstring.
 
-    def __init__(self, messages: list[LoggedMessage], publish: Any, state: PlaybackState) -> None:
-        if not messages:
+    ``messages`` is a list of them, or a function giving an iterator over the log's messages
+    from a log time on (None: from the start), as :func:`rig.logio.iter_messages` with
+    ``start_ns`` does: the log is then decoded as it plays, not held whole in memory (an hour
+    of log is some 20 million messages), and a seek starts a new pass there."""
+
+    def __init__(
+        self,
+        messages: list[LoggedMessage] | Callable[[int | None], Iterator[LoggedMessage]],
+        publish: Any,
+        state: PlaybackState,
+    ) -> None:
+        self._open = _from_list(messages) if isinstance(messages, list) else messages
+        self._it = self._open(None)
+        self._first = next(self._it, None)
+        if self._first is None:
             raise RigError("replay: the log holds no messages")
-        self.messages = messages
         self.publish = publish
         self.state = state
-        self.t0_ns = messages[0].log_time_ns
+        self.t0_ns = self._first.log_time_ns
         self.published = 0
-
-    def _index_at(self, t_s: float) -> int:
-        target = self.t0_ns + round(t_s * 1e9)
-        for i, m in enumerate(self.messages):
-            if m.log_time_ns >= target:
-                return i
-        return len(self.messages)
 
     def run(self, *, sleep: Any = time.sleep, clock: Any = time.monotonic) -> int:
         """Publish until the end or quit; returns the number of messages published."""
         st = self.state
-        i, n = 0, len(self.messages)
-        wall0, log0 = clock(), self.messages[0].log_time_ns
-        while i < n and not st.quit:
+        it, m = self._it, self._first
+        wall0, log0 = clock(), self.t0_ns
+        while m is not None and not st.quit:
             with st.lock:
                 if st.seek_s is not None:
-                    i = self._index_at(st.seek_s)
+                    it = self._open(self.t0_ns + round(st.seek_s * 1e9))
                     st.seek_s = None
-                    if i < n:
-                        wall0, log0 = clock(), self.messages[i].log_time_ns
+                    m = next(it, None)
+                    if m is not None:
+                        wall0, log0 = clock(), m.log_time_ns
                     continue
                 paused, stepping, speed = st.paused, st.step > 0, st.speed
             if paused and not stepping:
                 sleep(0.02)
-                wall0, log0 = clock(), self.messages[i].log_time_ns
+                wall0, log0 = clock(), m.log_time_ns
                 continue
-            m = self.messages[i]
             if speed > 0 and not stepping:
                 wait = (m.log_time_ns - log0) * 1e-9 / speed - (clock() - wall0)
                 if wait > 0:
@@ -79,11 +85,27 @@ class Playback:
                     continue
             self.publish(m.topic, msgspec.json.encode(m.data), m.log_time_ns)
             self.published += 1
-            i += 1
             if stepping and m.topic == "state":
                 with st.lock:
                     st.step -= 1  # one tick per step: the state message closes a tick's group
+            m = next(it, None)
         return self.published
+
+
+def _from_list(
+    messages: list[LoggedMessage],
+) -> Callable[[int | None], Iterator[LoggedMessage]]:
+    """A list's messages from a log time on: from the first logged at or after it."""
+
+    def open_at(start_ns: int | None) -> Iterator[LoggedMessage]:
+        i = 0
+        if start_ns is not None:
+            i = next(
+                (k for k, m in enumerate(messages) if m.log_time_ns >= start_ns), len(messages)
+            )
+        return iter(messages[i:])
+
+    return open_at
 
 
 def control_from(stream: Any, state: PlaybackState) -> None:
@@ -119,8 +141,12 @@ def replay_on_bus(log: str | Path, config: str | None, speed: float, start_s: fl
     from rig.replay import logged_config
 
     cfg = load_config(config) if config else logged_config(Path(log))
-    msgs = [m for m in iter_messages(log) if not m.topic.startswith(("raw_", "/"))]
+
+    def messages(start_ns: int | None) -> Iterator[LoggedMessage]:
+        return iter_messages(log, start_ns=start_ns, skip=("raw_", "/"))
+
     state = PlaybackState(speed=speed, seek_s=start_s if start_s > 0 else None)
+    playback = Playback(messages, None, state)  # a log without messages fails before the bus
     session = open_session(cfg.bus, role="rig")
     pub = TelemetryPublisher(session, cfg.rig.id, 0.0)
     status = {
@@ -152,7 +178,8 @@ def replay_on_bus(log: str | Path, config: str | None, speed: float, start_s: fl
     )
     threading.Thread(target=control_from, args=(sys.stdin, state), daemon=True).start()
     try:
-        return Playback(msgs, pub.put, state).run()
+        playback.publish = pub.put
+        return playback.run()
     finally:
         for closer in (getattr(server, "close", None), pub.close, session.close):
             if callable(closer):

@@ -1,11 +1,19 @@
 from __future__ import annotations
 
+import asyncio
 import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
+import pytest
+
+from drivers.errors import RigError
+from rig import logio
+from rig.config import RigConfig
+from rig.dryrun import run_lockstep
 from rig.logio import LoggedMessage
 from rig.playback import Playback, PlaybackState, control_from
 
@@ -144,3 +152,66 @@ def test_cli_replays_a_log_on_the_bus(tmp_path: Path) -> None:
     assert not reply.accepted and "replay" in reply.reason
     assert len(seen) > 20 and all("error_angle_deg" in s for s in seen)
     assert [s["seq"] for s in seen] == sorted(s["seq"] for s in seen)
+
+
+def test_a_seek_starts_a_new_pass_over_the_source() -> None:
+    """A source function (as the log's reader) is opened again at each seek, from the log time
+    sought; what plays is what the whole list from there would play."""
+    log = _log()
+    opened: list[int | None] = []
+
+    def source(start_ns: int | None) -> Iterator[LoggedMessage]:
+        opened.append(start_ns)
+        return iter([m for m in log if start_ns is None or m.log_time_ns >= start_ns])
+
+    st = PlaybackState(speed=0.0)
+    got: list[int] = []
+
+    def publish(topic: str, payload: bytes, t: int) -> None:
+        got.append(t)
+        if len(got) == 6:  # during tick 2: back to tick 1, and on to the end
+            st.seek_s = 1.25e-3
+
+    assert Playback(source, publish, st).run(sleep=lambda _: None, clock=time.monotonic) == 24
+    assert opened == [None, 1_250_000]
+    assert got[6:] == [m.log_time_ns for m in log[2:]]
+
+
+def test_an_empty_source_is_an_error() -> None:
+    with pytest.raises(RigError, match="no messages"):
+        Playback(lambda start_ns: iter(()), print, PlaybackState())
+
+
+@pytest.fixture(scope="module")
+def dry_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    log = tmp_path_factory.mktemp("playback") / "dry.mcap"
+    asyncio.run(run_lockstep(RigConfig(), 0.5, log))
+    return log
+
+
+@pytest.mark.parametrize("reader", ["parser", "mcap"])
+def test_the_log_read_from_a_time_is_the_whole_log_from_there(
+    dry_log: Path, reader: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """iter_messages(start_ns=, skip=) gives the messages from the first one of the rest logged
+    at or after start_ns: the list the player held before, cut at the seek. Both readers: the
+    log's own parser and the mcap package's (what takes a log the parser does not handle)."""
+    if reader == "mcap":
+
+        def unsupported(*_a: object) -> Iterator[LoggedMessage]:
+            raise logio._Unsupported("for the test")
+            yield  # a generator, as the parser
+
+        monkeypatch.setattr(logio, "_fast_iter", unsupported)
+    skip = ("raw_", "/")
+    whole = [m for m in logio.iter_messages_reference(dry_log) if not m.topic.startswith(skip)]
+    assert {m.topic for m in whole} >= {"imu", "state", "control", "probes", "esc", "wind"}
+    t0 = whole[0].log_time_ns
+    for start in (None, t0, t0 + 123_456_789, whole[-1].log_time_ns, whole[-1].log_time_ns + 1):
+        i = (
+            0
+            if start is None
+            else next((k for k, m in enumerate(whole) if m.log_time_ns >= start), len(whole))
+        )
+        got = list(logio.iter_messages(dry_log, start_ns=start, skip=skip))
+        assert got == whole[i:], start
