@@ -23,7 +23,7 @@ import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import msgspec
 from mcap.exceptions import McapError
@@ -198,9 +198,40 @@ def _decompress_many(frames: list[tuple[str, Any, int]]) -> list[Any]:
 def _fast_iter(
     p: Path, topics: list[str] | None, start_ns: int | None = None, skip: tuple[str, ...] = ()
 ) -> Iterator[LoggedMessage]:
-    buf = p.read_bytes()
-    if not buf.startswith(_MAGIC):
-        raise LogError(f"{p}: not an MCAP file")
+    with p.open("rb") as fh:
+        if fh.read(len(_MAGIC)) != _MAGIC:
+            raise LogError(f"{p}: not an MCAP file")
+        yield from _parse(_file_records(fh), topics, start_ns, skip)
+
+
+def _file_records(fh: BinaryIO) -> Iterator[tuple[int, bytes]]:
+    """(opcode, content) of each complete record from ``fh`` on, read a record at a time: a
+    reader holds a chunk, not the whole log (an hour of it is about 2 GB). Stops at a record
+    cut short, as :func:`_records`, and at the file's length when it was opened."""
+    size = os.fstat(fh.fileno()).st_size
+    pos = fh.tell()
+    head = _REC.size
+    while pos + head <= size:
+        top = fh.read(head)
+        if len(top) < head:
+            return  # the file shrank under us
+        op, n = _REC.unpack(top)
+        pos += head
+        if pos + n > size:
+            return  # truncated: the writer died inside this record
+        body = fh.read(n)
+        if len(body) < n:
+            return  # the file shrank under us
+        pos += n
+        yield op, body
+
+
+def _parse(
+    records: Iterator[tuple[int, bytes]],
+    topics: list[str] | None,
+    start_ns: int | None,
+    skip: tuple[str, ...],
+) -> Iterator[LoggedMessage]:
     want = None if topics is None else set(topics)
     # id -> (topic, its payloads' decoder); None: not wanted
     channels: dict[int, tuple[str, Any] | None] = {}
@@ -228,21 +259,21 @@ def _fast_iter(
                     start = -1
                 yield LoggedMessage(ch[0], log_time, seq, ch[1](view[a + _MSG.size : b]))
 
-    for op, a, b in _records(buf, len(_MAGIC), len(buf)):
+    for op, body in records:
         if op == _OP_CHUNK:
-            _start, _end, usize, _crc = _CHUNK.unpack_from(buf, a)
-            kind, off = _string(buf, a + _CHUNK.size)
-            (rlen,) = struct.unpack_from("<Q", buf, off)
+            _start, _end, usize, _crc = _CHUNK.unpack_from(body, 0)
+            kind, off = _string(body, _CHUNK.size)
+            (rlen,) = struct.unpack_from("<Q", body, off)
             off += 8
-            if off + rlen > b:
+            if off + rlen > len(body):
                 return
-            inner = _decompress(kind, buf[off : off + rlen], usize)
+            inner = _decompress(kind, body[off : off + rlen], usize)
             for op2, a2, b2 in _records(inner, 0, len(inner)):
                 yield from handle(inner, op2, a2, b2)
         elif op in (_OP_DATA_END, _OP_FOOTER):
             return  # the summary section repeats channels; the data section is complete
         else:
-            yield from handle(buf, op, a, b)
+            yield from handle(body, op, 0, len(body))
 
 
 def is_complete(path: str | Path) -> bool:
