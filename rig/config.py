@@ -120,7 +120,7 @@ class SimConfig:
         metadata={
             "unit": "",
             "doc": "dry runs' plant: python (sim.stand.Stand); compiled: motor lag, rotors and "
-            'plant step in numba kernels (sim.fast)',
+            "plant step in numba kernels (sim.fast)",
             "choices": PLANT_CORES,
         },
     )

@@ -8,6 +8,7 @@ from __future__ import annotations
 import asyncio
 import math
 import random
+import re
 import subprocess
 import sys
 from dataclasses import replace
@@ -125,7 +126,7 @@ def test_interp_is_the_feedforwards() -> None:
 def test_import_without_numba_is_an_import_error(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "numba", None)
     monkeypatch.delitem(sys.modules, "control.compiled")
-    with pytest.raises(ImportError, match="pip install 'numba>=0.60'"):
+    with pytest.raises(ImportError, match=re.escape("pip install 'numba>=0.60'")):
         import control.compiled  # noqa: F401
 
 
