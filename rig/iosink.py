@@ -77,6 +77,10 @@ if TYPE_CHECKING:
 _LEN = struct.Struct("<I")
 _F_SETPIPE_SZ = 1031  # Linux fcntl; raises the pipe buffer from 64 KiB
 PIPE_BYTES = 1 << 20
+BACKLOG_BYTES = 64 << 20
+"""What a blocking sink (lockstep, a re-run: nothing may be dropped) holds that the I/O process
+has not taken yet, before it waits for it: the run goes on while the new I/O process imports
+(a second or more here) instead of waiting on a full pipe."""
 REC_DECLARE, REC_REPLY, REC_STATUS = -1, -2, -3
 COMMAND_MAX_AGE_S = 0.8
 """Commands older than this are not handed to the loop: their querier is about to be told
@@ -315,7 +319,7 @@ class ProcessSink:
         self._batch.clear()
         self._pending += _LEN.pack(len(blob))
         self._pending += blob
-        self._drain(block=self.block_when_full)
+        self._drain(block=self.block_when_full and len(self._pending) > BACKLOG_BYTES)
 
     def _drain(self, *, block: bool) -> None:
         while self._pending:
@@ -331,7 +335,7 @@ class ProcessSink:
                 continue
             except BrokenPipeError as err:
                 self._die("the recorder process is gone (broken pipe)")
-                if block:
+                if block or self.block_when_full:  # a blocking sink never drops in silence
                     raise SinkError(self.failure or "the recorder process is gone") from err
                 return
             del self._pending[:n]

@@ -5,14 +5,18 @@ messages themselves)."""
 from __future__ import annotations
 
 import dataclasses
+import os
+import signal
+import threading
 from pathlib import Path
 from typing import Any
 
+import pytest
 from mcap.reader import make_reader
 
 from rig.config import RigConfig
 from rig.dryrun import run_lockstep
-from rig.iosink import ProcessSink
+from rig.iosink import PIPE_BYTES, ProcessSink, SinkError
 from rig.messages import ImuMsg, ProbeMsg
 
 
@@ -55,3 +59,49 @@ def test_put_values_is_put_of_the_message(tmp_path: Path) -> None:
         sink.close()
         logs.append(_messages(log))
     assert logs[0] == logs[1] and [m[0] for m in logs[0]] == ["imu", "probes", "imu"]
+
+
+def _fill(sink: ProcessSink, n: int) -> None:
+    imu = ImuMsg(0.5, 7, 123, (0.1, 0.2, 0.3, 0.9), (0.0, -1.5, 2.0), (9.81, 0.0, 0.5))
+    for k in range(n):
+        sink.put_values(ImuMsg.TOPIC, ImuMsg, (k * 1e-3, k, 123, *dataclasses.astuple(imu)[3:]), k)
+        if k % 50 == 49:
+            sink.flush()
+    sink.flush()
+
+
+def test_a_blocking_sink_goes_on_while_its_io_process_is_not_reading(tmp_path: Path) -> None:
+    """Lockstep's sink never drops, but it does not wait on a full pipe either while what it
+    holds is under BACKLOG_BYTES: a run goes on while its new I/O process still imports. The
+    I/O process is stopped here, so it reads nothing until it is let go; then the log holds
+    every message."""
+    log = tmp_path / "held.mcap"
+    sink = ProcessSink(log, chunk_size=65536, metadata={}, attachments={}, block_when_full=True)
+    assert sink.pid is not None
+    os.kill(sink.pid, signal.SIGSTOP)
+    n = 40_000  # some 3 MB of batches, three times the pipe's megabyte
+    filler = threading.Thread(target=_fill, args=(sink, n), daemon=True)
+    try:
+        filler.start()
+        filler.join(30.0)
+        assert not filler.is_alive(), "the sink waited on its stopped I/O process"
+        assert len(sink._pending) > PIPE_BYTES  # held, not written
+    finally:
+        os.kill(sink.pid, signal.SIGCONT)
+        filler.join(30.0)
+    sink.close()
+    got = _messages(log)
+    assert [m[2] for m in got] == list(range(n))  # their log times
+
+
+def test_a_blocking_sink_whose_io_process_died_raises_rather_than_drops(tmp_path: Path) -> None:
+    sink = ProcessSink(
+        tmp_path / "dead.mcap", chunk_size=65536, metadata={}, attachments={}, block_when_full=True
+    )
+    assert sink.pid is not None
+    os.kill(sink.pid, signal.SIGKILL)
+    sink._proc.join(10)
+    with pytest.raises(SinkError, match="recorder process"):
+        _fill(sink, 20_000)
+    with pytest.raises(SinkError):
+        sink.close()
