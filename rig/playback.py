@@ -67,6 +67,7 @@ class Playback:
         while m is not None and not st.quit:
             with st.lock:
                 if st.seek_s is not None:
+                    _close(it)  # the pass being left: its log file now, not at collection
                     it = self._open(self.t0_ns + round(st.seek_s * 1e9))
                     st.seek_s = None
                     m = next(it, None)
@@ -89,7 +90,14 @@ class Playback:
                 with st.lock:
                     st.step -= 1  # one tick per step: the state message closes a tick's group
             m = next(it, None)
+        _close(it)
         return self.published
+
+
+def _close(it: Iterator[LoggedMessage]) -> None:
+    close = getattr(it, "close", None)  # a generator's; a list's iterator has none
+    if close is not None:
+        close()
 
 
 def _from_list(
