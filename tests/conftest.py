@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -18,3 +21,17 @@ settings.load_profile("ci" if os.environ.get("CI") else "dev")
 @pytest.fixture
 def repo() -> Path:
     return REPO
+
+
+@pytest.fixture
+def python_out() -> Callable[[str], str]:
+    """What ``code`` prints, run by a new interpreter from the repo root (for what a test's
+    own process cannot show: which modules an import brings, an import without numba)."""
+
+    def run(code: str) -> str:
+        r = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO
+        )
+        return r.stdout.strip()
+
+    return run

@@ -5,9 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import struct
-import subprocess
-import sys
-from pathlib import Path
+from collections.abc import Callable
 
 import can
 import pytest
@@ -190,7 +188,9 @@ def test_node_status_fast_encode_is_bit_exact(
     assert decode_transfer_reference(fast).msg == msg
 
 
-def test_the_escs_node_status_is_encoded_without_the_library(repo: Path) -> None:
+def test_the_escs_node_status_is_encoded_without_the_library(
+    python_out: Callable[[str], str],
+) -> None:
     """The ESC driver sends a NodeStatus a second from the loop: the first one must not import
     the dronecan package (0.3-0.6 s of DSDL compiling), which stalled a real-time run."""
     code = (
@@ -199,10 +199,7 @@ def test_the_escs_node_status_is_encoded_without_the_library(repo: Path) -> None
         "encode(NodeStatus(uptime_sec=7), 10, 3)\n"
         "print('dronecan' in sys.modules)\n"
     )
-    r = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=repo
-    )
-    assert r.stdout.strip() == "False"
+    assert python_out(code) == "False"
 
 
 @SETTINGS

@@ -18,11 +18,8 @@ modelling difference: a wrong coefficient or sign moves the trajectory by 1e-6 o
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from collections.abc import Callable
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -296,7 +293,9 @@ def test_bad_inputs() -> None:
         f.set_state(rotor_speed_rad_s=[-1.0, 0.0, 0.0, 0.0])
 
 
-def test_without_numba_the_import_error_says_how_to_install_it(repo: Path) -> None:
+def test_without_numba_the_import_error_says_how_to_install_it(
+    python_out: Callable[[str], str],
+) -> None:
     code = (
         "import sys; sys.modules['numba'] = None\n"
         "try:\n"
@@ -304,8 +303,6 @@ def test_without_numba_the_import_error_says_how_to_install_it(repo: Path) -> No
         "except ImportError as e:\n"
         "    print(type(e).__name__, e)\n"
     )
-    r = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=repo
-    )
-    assert r.stdout.startswith("FastCoreUnavailable")
-    assert "pip install 'numba>=0.60'" in r.stdout
+    out = python_out(code)
+    assert out.startswith("FastCoreUnavailable")
+    assert "pip install 'numba>=0.60'" in out

@@ -9,8 +9,8 @@ import asyncio
 import math
 import random
 import re
-import subprocess
 import sys
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -130,7 +130,9 @@ def test_import_without_numba_is_an_import_error(monkeypatch: pytest.MonkeyPatch
         import control.compiled  # noqa: F401
 
 
-def test_a_re_run_s_imports_leave_out_the_dsdl_and_the_root_finders(repo: Path) -> None:
+def test_a_re_run_s_imports_leave_out_the_dsdl_and_the_root_finders(
+    python_out: Callable[[str], str],
+) -> None:
     """`rig replay --rerun` needs neither the dronecan package (its import compiles the DSDL
     definitions) nor scipy.optimize (sim.flapping's root finder): both cost a re-run's
     process about 0.3-0.5 s to import, which is most of a 60 s log's re-run."""
@@ -139,10 +141,8 @@ def test_a_re_run_s_imports_leave_out_the_dsdl_and_the_root_finders(repo: Path) 
         "import rig.cli, rig.config, rig.dryrun, rig.replay, rig.rerun_log, control.compiled\n"
         "print(sorted(m for m in ('dronecan', 'scipy.optimize') if m in sys.modules))\n"
     )
-    r = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=repo
-    )
-    assert r.stdout.strip() == "[]", r.stdout
+    out = python_out(code)
+    assert out == "[]", out
 
 
 COMMANDS = [
