@@ -67,7 +67,6 @@ from rig.replay import (
     SLOT_WIND,
     SLOTS,
     KernelRun,
-    gc_paused,
     new_per_tick,
 )
 
@@ -544,39 +543,39 @@ def write_log(
     run: KernelRun, cfg: RigConfig, path: Path, revision: Callable[[], str] | None = None
 ) -> None:
     """Write the re-run's log at ``path`` (as ``open_sink(cfg, path, "rerun")`` would), a
-    block of ticks at a time; ``revision``: its git revision's (dryrun.git_revision_started)."""
+    block of ticks at a time; ``revision``: its git revision's (dryrun.git_revision_started).
+    Its one caller, the compiled re-run, has the cyclic collector paused (replay.gc_paused)."""
     from rig.dryrun import _attachments, log_metadata
 
     assert run.imu is not None
     m = len(run.imu)
-    with gc_paused():
-        try:
-            rec = Recorder(
-                path,
-                chunk_size=cfg.log.chunk_size_bytes,
-                metadata=log_metadata(cfg, "rerun", revision),
-                attachments=_attachments(cfg),
-                tf_rate_hz=cfg.log.tf_rate_hz,
-                encoding=cfg.log.encoding,
-            )
-        except OSError as err:
-            raise LogError(f"{path}: cannot write the re-run's log: {err}") from err
-        try:
-            for lo in range(0, m, BLOCK_TICKS):
-                hi = min(m, lo + BLOCK_TICKS)
-                kind_of, payloads, log_times = _block(run, cfg, lo, hi)
-                rec.write_batch(_KINDS, kind_of, payloads, log_times)
-                del payloads  # before the next block is built
-        except OSError as err:
-            rec.abort()
-            raise LogError(f"{path}: cannot write the re-run's log: {err}") from err
-        except BaseException:
-            rec.abort()
-            raise
-        try:
-            rec.close()
-        except OSError as err:
-            raise LogError(f"{path}: cannot write the re-run's log: {err}") from err
+    try:
+        rec = Recorder(
+            path,
+            chunk_size=cfg.log.chunk_size_bytes,
+            metadata=log_metadata(cfg, "rerun", revision),
+            attachments=_attachments(cfg),
+            tf_rate_hz=cfg.log.tf_rate_hz,
+            encoding=cfg.log.encoding,
+        )
+    except OSError as err:
+        raise LogError(f"{path}: cannot write the re-run's log: {err}") from err
+    try:
+        for lo in range(0, m, BLOCK_TICKS):
+            hi = min(m, lo + BLOCK_TICKS)
+            kind_of, payloads, log_times = _block(run, cfg, lo, hi)
+            rec.write_batch(_KINDS, kind_of, payloads, log_times)
+            del payloads  # before the next block is built
+    except OSError as err:
+        rec.abort()
+        raise LogError(f"{path}: cannot write the re-run's log: {err}") from err
+    except BaseException:
+        rec.abort()
+        raise
+    try:
+        rec.close()
+    except OSError as err:
+        raise LogError(f"{path}: cannot write the re-run's log: {err}") from err
 
 
 class _Columns:
