@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 from rtconfig import patient_rig_toml, realtime_dry_run
 
@@ -126,122 +127,186 @@ def test_realtime_dry_run_over_pty_and_slcan(tmp_path: Path) -> None:
         assert controls[-1]["thrust_cmd_N"] == [0.0, 0.0, 0.0, 0.0]
 
 
-def test_commands_and_telemetry_over_the_bus_during_a_realtime_run(tmp_path: Path) -> None:
-    import time
+class _LiveRig:
+    """A ``rig sim --realtime`` process on its own loopback port, with a bus client, once the
+    rig reports ACTIVE: what the bus and dashboard tests below drive.
 
-    from rig.bus import RigClient
-    from rig.config import load_config
+    A starved machine can make the rig refuse to go ACTIVE, rightly: a CI run here once had
+    its preflight see the twin's IMU at 391 Hz, not 800, and the dry run ended DISARMED
+    ("could not arm"). That is the preflight's call, tested elsewhere; these tests are of the
+    bus. So a dry run that ends early before it is ACTIVE is started again, up to ``tries``
+    runs, each with a fresh log; any other end, or the last try, fails with the rig's stderr.
+    """
 
-    cfg_path = _cfg(tmp_path)
-    cfg = load_config(cfg_path)
-    log = tmp_path / "bus.mcap"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "rig",
-            "sim",
-            "--realtime",
-            "--duration",
-            "120",  # ended by SIGINT below, so a loaded machine cannot end it first
-            "--config",
-            str(cfg_path),
-            "--log",
-            str(log),
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=tmp_path,
-    )
-    try:
-        client = None
-        deadline = time.monotonic() + 30
-        while client is None and time.monotonic() < deadline:
+    def __init__(self, tmp_path: Path, tries: int = 3) -> None:
+        tmp_path.mkdir(parents=True, exist_ok=True)
+        self.tmp_path, self.tries = tmp_path, tries
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.client: Any = None
+        self.log = tmp_path / "rig.mcap"
+        self.err_path = tmp_path / "rig.err"
+        self.tried: list[str] = []  # why each earlier try ended
+
+    def stderr(self) -> str:
+        return self.err_path.read_text(errors="replace") if self.err_path.exists() else ""
+
+    def __enter__(self) -> _LiveRig:
+        try:
+            for k in range(self.tries):
+                if self._start(self.tmp_path / f"try{k}"):
+                    return self
+                self.tried.append(self.stderr())
+                assert "ended early" in self.tried[-1], self.tried
+        except BaseException:
+            self.__exit__()
+            raise
+        raise AssertionError(f"the rig never went ACTIVE in {self.tries} tries: {self.tried}")
+
+    def _start(self, where: Path) -> bool:
+        """One dry run: True once it is ACTIVE, False if it ended before that."""
+        import time
+
+        from rig.bus import RigClient
+
+        where.mkdir()
+        cfg_path = _cfg(where)
+        self.cfg = load_config(cfg_path)
+        self.log, self.err_path = where / "rig.mcap", where / "rig.err"
+        with self.err_path.open("wb") as err:
+            self.proc = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "rig",
+                    "sim",
+                    "--realtime",
+                    "--duration",
+                    "120",  # ended by SIGINT, so a loaded machine cannot end it first
+                    "--config",
+                    str(cfg_path),
+                    "--log",
+                    str(self.log),
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=err,
+                cwd=where,
+            )
+        deadline = time.monotonic() + 60
+        while self.client is None:
+            if self.proc.poll() is not None:
+                return False
+            assert time.monotonic() < deadline, ("no bus", self.stderr())
             try:
-                client = RigClient(cfg.bus, cfg.rig.id)
+                self.client = RigClient(self.cfg.bus, self.cfg.rig.id)
             except Exception:  # not listening yet
                 time.sleep(0.3)
-        assert client is not None
-        with client:
-            status = None
-            while status is None or status.get("mode") != "ACTIVE":
-                assert time.monotonic() < deadline, status
-                status = client.status(timeout_s=0.5)
-                time.sleep(0.2)
+        status: dict[str, Any] | None = None
+        while status is None or status.get("mode") != "ACTIVE":
+            if self.proc.poll() is not None:
+                self.client.close()
+                self.client = None
+                return False
+            assert time.monotonic() < deadline, (status, self.stderr())
+            status = self.client.status(timeout_s=0.5)
+            time.sleep(0.2)
+        return True
+
+    def stop(self) -> None:
+        """SIGINT (the rig e-stops and closes its log), and wait for the process."""
+        assert self.proc is not None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+        self.proc.wait(60)
+
+    def __exit__(self, *exc: object) -> None:
+        if self.client is not None:
+            self.client.close()
+        if self.proc is not None:
+            self.stop()
+
+
+def _ended_itself(rig: _LiveRig) -> bool:
+    """The dry run ended on its own, not by the test's SIGINT: a FAILSAFE on a starved machine
+    (it says why on stderr; any other end fails the test)."""
+    assert rig.proc is not None
+    if rig.proc.poll() is None:
+        return False
+    assert "ended early" in rig.stderr(), rig.stderr()
+    return True
+
+
+def test_commands_and_telemetry_over_the_bus_during_a_realtime_run(tmp_path: Path) -> None:
+    import threading
+    import time
+
+    tried: list[str] = []
+    for k in range(3):  # a run a starved machine stopped before the gust is tried again
+        with _LiveRig(tmp_path / f"run{k}") as rig:
             seen: dict[str, dict] = {}
-            client.subscribe(["state", "control"], lambda t, d: seen.setdefault(t, d))
-            ok = client.command("flow_sensing", {"enabled": False})
-            bad = client.command("gains", {"k_R": -5})
-            gust = client.command("gust", {"amplitude_m_s": 10.0, "duration_s": 1.0})
-            time.sleep(1.5)
-        assert ok.accepted and ok.mode == "ACTIVE"
-        assert not bad.accepted and "gains.k_R" in bad.reason
-        assert gust.accepted, gust.reason
-        assert seen["state"]["mode"] == "ACTIVE" and "thrust_cmd_N" in seen["control"]
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)  # the rig e-stops and closes its log
-        proc.wait(60)
-    events = [m.data for m in iter_messages(log, ["events"])]
+            gust_seen = threading.Event()
+
+            def on_message(
+                topic: str, data: dict, seen: dict = seen, ev: threading.Event = gust_seen
+            ) -> None:
+                seen.setdefault(topic, data)
+                if topic == "wind" and abs(data["wind_B_m_s"][0]) > 5.0:
+                    ev.set()
+
+            rig.client.subscribe(["state", "control", "wind"], on_message)
+            ok = rig.client.command("flow_sensing", {"enabled": False})
+            bad = rig.client.command("gains", {"k_R": -5})
+            gust = rig.client.command("gust", {"amplitude_m_s": 10.0, "duration_s": 1.0})
+            # The twin process blows the gust on its own clock: wait for the estimate to
+            # follow (a starved machine can be seconds late), then stop the rig.
+            deadline = time.monotonic() + 20
+            while not gust_seen.wait(0.2) and time.monotonic() < deadline:
+                if _ended_itself(rig):
+                    break
+            if not gust_seen.is_set() and _ended_itself(rig):
+                tried.append(rig.stderr())
+                continue
+        break
+    else:
+        raise AssertionError(f"every dry run ended before the gust: {tried}")
+    assert ok.accepted and ok.mode == "ACTIVE"
+    assert not bad.accepted and "gains.k_R" in bad.reason
+    assert gust.accepted, gust.reason
+    assert seen["state"]["mode"] == "ACTIVE" and "thrust_cmd_N" in seen["control"]
+    events = [m.data for m in iter_messages(rig.log, ["events"])]
     assert any(e["kind"] == "command" and e["reason"].startswith("flow_sensing") for e in events)
     assert any(e["kind"] == "rejected" and "gains.k_R" in e["reason"] for e in events)
-    # The twin process blew the gust: the probes saw it and the estimate followed.
-    winds = [m.data["wind_B_m_s"] for m in iter_messages(log, ["wind"])]
-    assert max(abs(w[0]) for w in winds) > 5.0
+    # The twin process blew the gust: the probes saw it and the estimate followed, in the log.
+    winds = [m.data["wind_B_m_s"] for m in iter_messages(rig.log, ["wind"])]
+    assert max(abs(w[0]) for w in winds) > 5.0, rig.stderr()
 
 
 async def test_dashboard_against_a_real_rig_over_zenoh(tmp_path: Path) -> None:
     """The dashboard on a live real-time dry run: it follows the rig's mode, and its e-stop key
     latches the rig in ESTOP."""
-    import asyncio
     import time
 
-    from rig.bus import RigClient
-    from rig.config import load_config
     from rig.dash import DashApp, ZenohLink
     from rig.dash.widgets import ModePanel
 
-    cfg_path = _cfg(tmp_path)  # patient watchdogs: what is tested is the dashboard
-    cfg = load_config(cfg_path)
-    log = tmp_path / "dash.mcap"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "rig",
-            "sim",
-            "--realtime",
-            "--duration",
-            "120",  # ended by SIGINT below; long enough that a loaded machine cannot outlast it
-            "--config",
-            str(cfg_path),
-            "--log",
-            str(log),
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        cwd=tmp_path,
-    )
-    try:
-        client = None
-        deadline = time.monotonic() + 30
-        while client is None and time.monotonic() < deadline:
-            try:
-                client = RigClient(cfg.bus, cfg.rig.id)
-            except Exception:  # not listening yet
-                await asyncio.sleep(0.3)
-        assert client is not None
-        with client:
-            app = DashApp(ZenohLink(client), cfg.rig.id, dry_run=True)
+    tried: list[str] = []
+    for k in range(3):  # a run a starved machine stopped before the dashboard drew it: again
+        # Patient watchdogs (see _cfg): what is tested is the dashboard.
+        with _LiveRig(tmp_path / f"run{k}") as rig:
+            proc = rig.proc
+            assert proc is not None
+            app = DashApp(ZenohLink(rig.client), rig.cfg.rig.id, dry_run=True)
             async with app.run_test(size=(120, 40)) as pilot:
                 panel = app.query_one(ModePanel)
                 deadline = time.monotonic() + 40  # each phase has its own allowance
-                # ACTIVE, or FAILSAFE if a loaded machine starved the twin: either way the
-                # dashboard follows the rig's own transitions, and the e-stop works from both.
-                while panel.view.mode not in ("ACTIVE", "FAILSAFE"):
-                    assert time.monotonic() < deadline, panel.view.mode
+                # ACTIVE, or FAILSAFE if a loaded machine starved the twin since: either way
+                # the dashboard follows the rig's own transitions, and the e-stop works from
+                # both.
+                while panel.view.mode not in ("ACTIVE", "FAILSAFE") and not _ended_itself(rig):
+                    assert time.monotonic() < deadline, (panel.view.mode, rig.stderr())
                     await pilot.pause(0.2)
+                if panel.view.mode not in ("ACTIVE", "FAILSAFE"):
+                    tried.append(rig.stderr())
+                    continue
                 assert panel.view.link == "live"
                 self_stopped = panel.view.mode == "FAILSAFE"  # then the dry run ends by itself
                 if not self_stopped:
@@ -254,20 +319,24 @@ async def test_dashboard_against_a_real_rig_over_zenoh(tmp_path: Path) -> None:
                             break
                         assert time.monotonic() < deadline, panel.view.mode
                         await pilot.pause(0.2)
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)  # the rig e-stops and closes its log
-        proc.wait(60)
-    events = [m.data for m in iter_messages(log, ["events"])]
+        events = [m.data for m in iter_messages(rig.log, ["events"])]
+        estops = [e for e in events if e["mode"] == "ESTOP" and e["kind"] == "transition"]
+        failsafe = [e for e in events if e["mode"] == "FAILSAFE" and e["kind"] == "transition"]
+        if self_stopped or estops or not failsafe:
+            break
+        tried.append(rig.stderr())  # starved into FAILSAFE between the draw and the key
+    else:
+        raise AssertionError(f"every dry run ended before the dashboard drew it: {tried}")
+    controls = [m.data for m in iter_messages(rig.log, ["control"])]
     if self_stopped:
-        assert any(e["mode"] == "FAILSAFE" and "IMU" in e["reason"] for e in events)
+        # The supervisor's own stop (a starved twin: the IMU watchdog; a starved loop let the
+        # stand tilt past its envelope once here): the motors were stopped.
+        assert failsafe and controls[-1]["thrust_cmd_N"] == [0.0, 0.0, 0.0, 0.0], failsafe
         return
-    estops = [e for e in events if e["mode"] == "ESTOP" and e["kind"] == "transition"]
     assert estops, [e["reason"] for e in events if e["kind"] == "transition"]
     estop = estops[0]
     assert "dashboard" in estop["reason"]
     # No tick drove the motors after the e-stop (the stop itself is sent on the way out).
-    controls = [m.data for m in iter_messages(log, ["control"])]
     assert all(
         c["thrust_cmd_N"] == [0.0, 0.0, 0.0, 0.0] for c in controls if c["t_s"] > estop["t_s"]
     )
