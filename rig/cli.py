@@ -158,6 +158,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--out", metavar="DIR", default="paper", help="output directory (default ./paper)"
     )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=0,
+        metavar="N",
+        help="processes for the seven scenario runs (default: one per core; 1: one by one)",
+    )
     p.add_argument("--json", action="store_true", help="print the numbers as one JSON object")
     p.set_defaults(func=cmd_paper)
 
@@ -367,7 +374,9 @@ def cmd_paper(args: argparse.Namespace) -> int:
         if not quiet:
             print(f"  ran {name}", flush=True)
 
-    res = reproduce(out, cfg, progress=progress)
+    if args.workers < 0:
+        raise ConfigError(f"--workers: must be >= 0, got {args.workers}")
+    res = reproduce(out, cfg, progress=progress, workers=args.workers or None)
     if args.json:
         print(json.dumps({k: res[k] for k in ("fig2", "gust", "rates", "figures")}))
         return EXIT_OK

@@ -3,6 +3,11 @@
 One command (``rig paper --out DIR``) runs the shipped paper scenarios in lockstep, keeps their
 logs, and writes PNG figures and ``paper.json`` with the figures' numbers side by side with
 what the paper reports.
+
+The seven scenarios are independent lockstep runs, each seeded by its file: they run across
+the machine's cores (``--workers``, one process each, as ``rig experiment`` runs its matrix),
+and Fig. 2 and Fig. 3 are drawn meanwhile. A run's log does not depend on the process it ran
+in, so the figures and numbers are those of a run one after another (``--workers 1``).
 """
 
 from __future__ import annotations
@@ -10,6 +15,8 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import os
+from concurrent.futures import Future, ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -114,22 +121,58 @@ def fig3(cfg: RigConfig, out: Path) -> None:
     plt.close(fig)
 
 
-def reproduce(out: Path, cfg: RigConfig | None = None, *, progress: Any = None) -> dict[str, Any]:
-    """Run the paper scenarios and write figures and numbers into ``out``."""
+def _run_scenario(cfg: RigConfig, name: str, log: str, inline_sink: bool) -> str:
+    """One paper scenario in lockstep, logged to ``log`` (in a worker process, the sink is
+    inline: the worker is the parallelism)."""
+    sc = load_scenario(scenario_dir() / f"{name}.toml", cfg)
+    asyncio.run(
+        run_lockstep(sc.config, sc.duration_s, Path(log), scenario=sc, inline_sink=inline_sink)
+    )
+    return name
+
+
+def reproduce(
+    out: Path,
+    cfg: RigConfig | None = None,
+    *,
+    progress: Any = None,
+    workers: int | None = None,
+) -> dict[str, Any]:
+    """Run the paper scenarios and write figures and numbers into ``out``.
+
+    ``workers``: processes for the scenarios (default: one per core, at most one per
+    scenario); 1 runs them one after another in this process."""
     cfg = cfg or RigConfig()
+    names = (*GUST, *RATES)  # the 10 s runs first: the 3 s ones fill in behind them
+    for name in names:  # a broken scenario file fails before any CPU is spent
+        load_scenario(scenario_dir() / f"{name}.toml", cfg)
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
-    result: dict[str, Any] = {"fig2": fig2(cfg, out)}
-    fig3(cfg, out)
-    runs: dict[str, RunData] = {}
-    for name in (*GUST, *RATES):
-        sc = load_scenario(scenario_dir() / f"{name}.toml", cfg)
-        log = logs / f"{name}.mcap"
-        asyncio.run(run_lockstep(sc.config, sc.duration_s, log, scenario=sc))
-        runs[name] = load_run(log, name)
-        if progress is not None:
-            progress(name)
+    n_workers = max(1, min(workers or os.cpu_count() or 1, len(names)))
+    result: dict[str, Any] = {}
+    if n_workers == 1:
+        result["fig2"] = fig2(cfg, out)
+        fig3(cfg, out)
+        for name in names:
+            _run_scenario(cfg, name, str(logs / f"{name}.mcap"), False)
+            if progress is not None:
+                progress(name)
+    else:
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("spawn")) as pool:
+            futs: list[Future[str]] = [
+                pool.submit(_run_scenario, cfg, name, str(logs / f"{name}.mcap"), True)
+                for name in names
+            ]
+            result["fig2"] = fig2(cfg, out)
+            fig3(cfg, out)
+            for fut in futs:
+                name = fut.result()
+                if progress is not None:
+                    progress(name)
+    runs = {name: load_run(logs / f"{name}.mcap", name) for name in names}
     _overlay(
         [runs[n] for n in GUST], out, "fig4_gust_psi", "20 m/s gust response (Fig. 4)", psi=True
     )

@@ -244,6 +244,18 @@ def test_paper_command_writes_every_figure(tmp_path: Path) -> None:
     assert json.loads((out / "paper.json").read_text())["gust"] == d["gust"]
 
 
+def test_paper_refuses_a_negative_worker_count(tmp_path: Path) -> None:
+    p = subprocess.run(
+        [sys.executable, "-m", "rig", "paper", "--out", str(tmp_path / "p"), "--workers", "-1"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert p.returncode == 2 and "--workers: must be >= 0, got -1" in p.stderr, p.stderr
+    assert not (tmp_path / "p").exists()  # refused before anything ran or was written
+
+
 @pytest.mark.parametrize("n_runs", [3, 12, 25])
 def test_every_run_has_a_colour_of_its_own(
     n_runs: int, gust_log: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
