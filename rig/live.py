@@ -17,6 +17,7 @@ awaited. Callers enter :func:`rig.rt.quiet_collector` before they open the devic
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import signal
 import time
@@ -293,6 +294,8 @@ class LiveRunner:
             for fd in readers:
                 aloop.remove_reader(fd)
             loop.escs.stop()
+            if installed:
+                await _let_queued_signals_run()
             loop.flush_probes()  # the samples received after the last tick
             loop.flush_events(loop.clock.now_ns())
             self._push_status(force=True)
@@ -309,6 +312,23 @@ class LiveRunner:
         if error is not None and not isinstance(error, (KeyboardInterrupt, asyncio.CancelledError)):
             raise error
         return res
+
+
+SIGNAL_GRACE_S = 0.001
+
+
+async def _let_queued_signals_run() -> None:
+    """Let the handler of a signal that arrived as the run ended run, before the last events
+    are logged and the handlers removed.
+
+    asyncio runs a signal's handler in a later loop iteration: the signal wakes the loop's
+    self-pipe, whose reader queues the handler. A SIGINT that lands in the tick that ends a
+    run (a dry run's operator stopping it after a FAILSAFE) would otherwise find its handler
+    removed and be lost, its e-stop neither made nor logged. A short sleep, not a few
+    ``sleep(0)``: the loop then waits in its selector, sees the self-pipe, and runs the queued
+    handler before this timer is due. A second cancellation does not skip the logging."""
+    with contextlib.suppress(asyncio.CancelledError):
+        await asyncio.sleep(SIGNAL_GRACE_S)
 
 
 class _Receivers:

@@ -337,6 +337,38 @@ async def test_sigterm_estops_and_ends_the_run(direct: bool) -> None:
 
 
 @BOTH_WAYS
+async def test_a_signal_while_the_run_ends_is_logged(direct: bool) -> None:
+    # The run is already ending (a dry run's operator asked it to stop after a FAILSAFE) when
+    # SIGINT arrives: asyncio queues its handler behind the runner, and the e-stop it makes is
+    # still an event in the log, as every transition is.
+    loop, imu, escs = make(imu_timeout_s=1.0, direct=direct)
+    loop.sink = sink = _Sink()
+    runner = LiveRunner(loop)
+    ticks = 0
+
+    def end_with_a_signal(r: LiveRunner) -> None:
+        nonlocal ticks
+        ticks += 1
+        if ticks == 10:
+            r.loop.supervisor.failsafe(r._now_s(), "a test's failsafe")
+            r.request_stop("failsafe")
+            os.kill(os.getpid(), signal.SIGINT)  # pending: its handler has not run yet
+
+    runner.on_tick = end_with_a_signal
+    run = asyncio.create_task(runner.run(max_duration_s=5.0))
+    await _feed(imu, 5)
+    runner.handle_local("arm", b'{"confirm": true}')
+    runner.handle_local("activate", b"{}")
+    await _feed(imu, 10)
+    res = await asyncio.wait_for(run, 2.0)
+    assert res.reason == "failsafe" and res.final_mode == "ESTOP"
+    logged = [(m.mode, m.reason) for t, m in sink.got if t == EventMsg.TOPIC]
+    assert ("FAILSAFE", "failsafe: a test's failsafe") in logged, logged
+    assert ("ESTOP", "e-stop: SIGINT received") in logged, logged
+    assert escs.sent[-1] == (0.0, 0.0, 0.0, 0.0)
+
+
+@BOTH_WAYS
 async def test_a_controller_error_failsafes_on_that_tick_and_the_loop_goes_on(direct: bool) -> None:
     # A loaded machine must not trip the IMU first.
     loop, imu, escs = make(imu_timeout_s=1.0, direct=direct)
