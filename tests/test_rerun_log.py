@@ -289,9 +289,9 @@ def realtime_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A real-time dry run's log: host-clock periods (uneven), latencies, missed samples."""
     tmp = tmp_path_factory.mktemp("rt")
     # The test is of the re-run, not of the IMU watchdog; and a run that a starved machine
-    # ended early leaves too short a log to test it on: one more try, then the test fails
+    # ended early leaves too short a log to test it on: two more tries, then the test fails
     # with the run's own error.
-    p, log = realtime_dry_run(patient_rig_toml(), tmp, 2.5, tries=2)
+    p, log = realtime_dry_run(patient_rig_toml(), tmp, 2.5, tries=3)
     if not log.exists():
         pytest.fail(f"the real-time dry run wrote no log: {p.stderr.strip()[-300:]}")
     if p.returncode != 0:

@@ -85,9 +85,9 @@ def test_calibration_refuses_a_windy_window(tmp_path: Path) -> None:
 
 def test_realtime_dry_run_over_pty_and_slcan(tmp_path: Path) -> None:
     cfg = _cfg(tmp_path)
-    # One more try if a starved machine ended the run early (a fresh clone's test run here
+    # Two more tries if a starved machine ended the run early (a fresh clone's test run here
     # once failed the preflight: the twin's IMU at 455 Hz, not 800); then the run's own error.
-    p, log = realtime_dry_run(cfg.read_text(), tmp_path, 2.0, "--json", tries=2)
+    p, log = realtime_dry_run(cfg.read_text(), tmp_path, 2.0, "--json", tries=3)
     events = [m.data for m in iter_messages(log, ["events"])]
     modes = [(e["previous"], e["mode"]) for e in events if e["kind"] == "transition"]
     assert ("DISARMED", "ARMED") in modes and ("ARMED", "ACTIVE") in modes, (modes, p.stderr)

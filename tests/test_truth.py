@@ -81,8 +81,8 @@ def windy_realtime(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict
     still = "[wind.steady]\nvelocity_W_m_s = [0.0, 0.0, 0.0]\n"
     assert still in text
     windy = text.replace(still, "[wind.steady]\nvelocity_W_m_s = [3.0, 0.0, 0.0]\n")
-    # A run that a starved machine ended early: one more try, then the run's own error.
-    p, log = realtime_dry_run(windy, tmp, 2.0, "--json", tries=2)
+    # A run that a starved machine ended early: two more tries, then the run's own error.
+    p, log = realtime_dry_run(windy, tmp, 2.0, "--json", tries=3)
     assert p.returncode == 0, p.stderr[-2000:]
     return log, json.loads(p.stdout.strip().splitlines()[-1])
 
