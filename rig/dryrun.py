@@ -31,7 +31,6 @@ from rig.errors import ConfigError, SupervisorError
 from rig.faults import FaultInjector
 from rig.iosink import InlineSink, ProcessSink, Sink, SinkError
 from rig.preflight import preflight
-from rig.recorder import Recorder
 from rig.runtime import Loop, build_devices, setpoint_from
 from rig.scenario import Scenario
 from rig.supervisor import Mode
@@ -217,15 +216,13 @@ def open_sink(
     if inline:
         if log_path is None:
             return None
-        return InlineSink(
-            Recorder(
-                log_path,
-                chunk_size=cfg.log.chunk_size_bytes,
-                metadata=log_metadata(cfg, mode),
-                attachments=_attachments(cfg),
-                tf_rate_hz=cfg.log.tf_rate_hz,
-                encoding=cfg.log.encoding,
-            )
+        return InlineSink.open(
+            log_path,
+            chunk_size=cfg.log.chunk_size_bytes,
+            metadata=log_metadata(cfg, mode),
+            attachments=_attachments(cfg),
+            tf_rate_hz=cfg.log.tf_rate_hz,
+            encoding=cfg.log.encoding,
         )
     return ProcessSink(
         log_path,

@@ -110,20 +110,41 @@ class Sink(Protocol):
 
 
 class InlineSink:
-    """Record in the caller's thread through a :class:`rig.recorder.Recorder`."""
+    """Record in the caller's thread through a :class:`rig.recorder.Recorder`.
+
+    A failed write (a full disk, a log path that is a directory) raises :class:`SinkError`
+    with the one line the I/O process would report (:func:`_write_error`), not the bare
+    OSError: a batch run's worker (``rig experiment``, ``rig paper``) hands it to a CLI that
+    prints it as an error, not as a traceback."""
 
     def __init__(self, recorder: Any) -> None:
         self.recorder = recorder
         self._dropped = 0
 
+    @classmethod
+    def open(cls, path: Path, **recorder_options: Any) -> InlineSink:
+        """A sink on a new :class:`rig.recorder.Recorder` of ``path``."""
+        from rig.recorder import Recorder
+
+        try:
+            return cls(Recorder(path, **recorder_options))
+        except OSError as err:
+            raise SinkError(_write_error(str(path), err)) from err
+
     def put(self, topic: str, msg: Any, t_ns: int) -> None:
-        self.recorder.write(topic, msg, t_ns)
+        try:
+            self.recorder.write(topic, msg, t_ns)
+        except OSError as err:
+            raise SinkError(_write_error(str(self.recorder.path), err)) from err
 
     def flush(self) -> None:
         pass
 
     def close(self) -> None:
-        self.recorder.close()
+        try:
+            self.recorder.close()
+        except OSError as err:
+            raise SinkError(_write_error(str(self.recorder.path), err)) from err
 
     @property
     def dropped(self) -> int:

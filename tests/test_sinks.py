@@ -105,3 +105,21 @@ def test_a_blocking_sink_whose_io_process_died_raises_rather_than_drops(tmp_path
         _fill(sink, 20_000)
     with pytest.raises(SinkError):
         sink.close()
+
+
+def test_an_inline_sink_reports_a_failed_write_as_the_io_process_does(tmp_path: Path) -> None:
+    # A batch run's worker records inline: its failure must be the one-line SinkError the CLI
+    # prints, not a bare OSError (rig paper printed a traceback for a log path that was a
+    # directory).
+    from rig.iosink import InlineSink
+
+    where = tmp_path / "run.mcap"
+    where.mkdir()
+    with pytest.raises(SinkError, match=r"log write to disk failed: .*run\.mcap: .*\[EISDIR\]"):
+        InlineSink.open(where)
+    sink = InlineSink.open(tmp_path / "ok.mcap", chunk_size=512)
+    sink.put(ImuMsg.TOPIC, ImuMsg(0.0, 7, 0, (0.0, 0.0, 0.0, 1.0), (0.0,) * 3, (0.0,) * 3), 1)
+    sink.close()
+    from rig.logio import iter_messages
+
+    assert [m.data["seq"] for m in iter_messages(tmp_path / "ok.mcap", ["imu"])] == [7]
