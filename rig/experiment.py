@@ -25,7 +25,8 @@ import os
 import re
 import time
 import tomllib
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections.abc import Sequence
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -135,6 +136,19 @@ def _run_one(cfg_path: str | None, variant: Variant, log: str) -> dict[str, Any]
     return s.as_dict()
 
 
+def cancel_on_failure(futs: Sequence[Future[Any]]) -> None:
+    """When one of ``futs`` fails, cancel those not yet started: a batch with a broken run
+    ends after the runs already going, not after all of them."""
+
+    def done(fut: Future[Any]) -> None:
+        if not fut.cancelled() and fut.exception() is not None:
+            for other in futs:
+                other.cancel()
+
+    for fut in futs:
+        fut.add_done_callback(done)
+
+
 def run_experiment(
     exp: Experiment, out: Path, cfg_path: str | None, *, progress: bool = True
 ) -> dict[str, Any]:
@@ -163,6 +177,7 @@ def run_experiment(
             pool.submit(_run_one, cfg_path, v, str(logs / f"{v.name}.mcap")): v
             for v in exp.variants
         }
+        cancel_on_failure(list(futs))
         for fut in as_completed(futs):
             v = futs[fut]
             results[v.name] = fut.result()

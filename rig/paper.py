@@ -24,6 +24,7 @@ import numpy as np
 
 from rig.config import RigConfig
 from rig.dryrun import run_lockstep
+from rig.experiment import cancel_on_failure
 from rig.report import RunData, _pyplot, load_run, summarize
 from rig.scenario import load_scenario
 from sim import flapping
@@ -166,6 +167,7 @@ def reproduce(
                 pool.submit(_run_scenario, cfg, name, str(logs / f"{name}.mcap"), True)
                 for name in names
             ]
+            cancel_on_failure(futs)
             result["fig2"] = fig2(cfg, out)
             fig3(cfg, out)
             for fut in futs:

@@ -73,3 +73,19 @@ def test_experiment_runs_in_parallel_and_reports(tmp_path: Path) -> None:
     assert rows[True]["peak_error_deg"] < rows[False]["peak_error_deg"]
     assert len(list((out / "logs").glob("*.mcap"))) == 2
     assert (out / "psi.png").is_file() and (out / "experiment.json").is_file()
+
+
+def test_a_failed_run_cancels_the_runs_not_yet_started() -> None:
+    from concurrent.futures import Future
+
+    from rig.experiment import cancel_on_failure
+
+    futs: list[Future[str]] = [Future() for _ in range(4)]
+    cancel_on_failure(futs)
+    assert futs[0].set_running_or_notify_cancel() and futs[1].set_running_or_notify_cancel()
+    futs[2].cancel()  # cancelled already: no second failure to report
+    futs[0].set_result("ran")  # a run that succeeds cancels nothing
+    assert not futs[3].cancelled()
+    futs[1].set_exception(RuntimeError("a broken run"))
+    assert futs[3].cancelled()  # not started: never will be
+    assert futs[0].result() == "ran"  # the runs already done or going keep their results
