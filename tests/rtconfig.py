@@ -31,6 +31,12 @@ def patient_rig_toml(text: str | None = None) -> str:
     return text.replace(_IMU_TIMEOUT, _PATIENT_IMU_TIMEOUT).replace(_OVERRUNS, _PATIENT_OVERRUNS)
 
 
+def realtime_command(duration_s: float, cfg: Path, log: Path, *extra: str) -> list[str]:
+    """The argv of ``rig sim --realtime`` for ``duration_s`` on ``cfg``, logging to ``log``."""
+    rig = [sys.executable, "-m", "rig", "sim", "--realtime", "--duration", f"{duration_s:g}"]
+    return [*rig, *extra, "--config", str(cfg), "--log", str(log)]
+
+
 def realtime_dry_run(
     text: str, tmp: Path, duration_s: float, *extra: str, tries: int = 1
 ) -> tuple[subprocess.CompletedProcess[str], Path]:
@@ -39,10 +45,9 @@ def realtime_dry_run(
     tried again, up to ``tries`` runs in all."""
     cfg, log = tmp / "rig.toml", tmp / "rt.mcap"
     cfg.write_text(text)
-    cmd = [sys.executable, "-m", "rig", "sim", "--realtime", "--duration", f"{duration_s:g}"]
     for _ in range(tries):
         p = subprocess.run(
-            [*cmd, *extra, "--config", str(cfg), "--log", str(log)],
+            realtime_command(duration_s, cfg, log, *extra),
             capture_output=True,
             text=True,
             timeout=180,

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from rtconfig import patient_rig_toml, realtime_dry_run
+from rtconfig import patient_rig_toml, realtime_command, realtime_dry_run
 
 from rig.calibration import load_calibration
 from rig.config import load_config
@@ -173,20 +173,9 @@ class _LiveRig:
         self.cfg = load_config(cfg_path)
         self.log, self.err_path = where / "rig.mcap", where / "rig.err"
         with self.err_path.open("wb") as err:
+            # 120 s: ended by SIGINT, so a loaded machine cannot end it first.
             self.proc = subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "rig",
-                    "sim",
-                    "--realtime",
-                    "--duration",
-                    "120",  # ended by SIGINT, so a loaded machine cannot end it first
-                    "--config",
-                    str(cfg_path),
-                    "--log",
-                    str(self.log),
-                ],
+                realtime_command(120, cfg_path, self.log),
                 stdout=subprocess.DEVNULL,
                 stderr=err,
                 cwd=where,
