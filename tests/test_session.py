@@ -127,63 +127,69 @@ def test_realtime_dry_run_over_pty_and_slcan(tmp_path: Path) -> None:
         assert controls[-1]["thrust_cmd_N"] == [0.0, 0.0, 0.0, 0.0]
 
 
+class _EndedEarly(Exception):
+    """The dry run stopped itself before the test had what it tests: a starved machine (its
+    stderr says "ended early"). The test starts another run (_TRIES in all)."""
+
+
+_TRIES = 3
+
+
 class _LiveRig:
     """A ``rig sim --realtime`` process on its own loopback port, with a bus client, once the
     rig reports ACTIVE: what the bus and dashboard tests below drive.
 
-    A starved machine can make the rig refuse to go ACTIVE, rightly: a CI run here once had
-    its preflight see the twin's IMU at 391 Hz, not 800, and the dry run ended DISARMED
-    ("could not arm"). That is the preflight's call, tested elsewhere; these tests are of the
-    bus. So a dry run that ends early before it is ACTIVE is started again, up to ``tries``
-    runs, each with a fresh log; any other end, or the last try, fails with the rig's stderr.
+    A starved machine can stop the rig before the test is done with it, rightly: a CI run
+    here once had its preflight see the twin's IMU at 391 Hz, not 800, and the dry run ended
+    DISARMED ("could not arm"); here, beside CPU hogs, runs went FAILSAFE after ACTIVE. That
+    is the supervisor's call, tested elsewhere; these tests are of the bus. Such a run raises
+    :class:`_EndedEarly` (from ``with`` if it never went ACTIVE, from :meth:`raise_if_ended`
+    after), and the test starts another; any other end fails with the rig's stderr.
     """
 
-    def __init__(self, tmp_path: Path, tries: int = 3) -> None:
-        tmp_path.mkdir(parents=True, exist_ok=True)
-        self.tmp_path, self.tries = tmp_path, tries
+    def __init__(self, where: Path) -> None:
+        where.mkdir(parents=True)
+        self.where = where
+        self.cfg_path = _cfg(where)
+        self.cfg = load_config(self.cfg_path)
+        self.log, self.err_path = where / "rig.mcap", where / "rig.err"
         self.proc: subprocess.Popen[bytes] | None = None
         self.client: Any = None
-        self.log = tmp_path / "rig.mcap"
-        self.err_path = tmp_path / "rig.err"
-        self.tried: list[str] = []  # why each earlier try ended
 
     def stderr(self) -> str:
         return self.err_path.read_text(errors="replace") if self.err_path.exists() else ""
 
+    def raise_if_ended(self) -> None:
+        """_EndedEarly if the run stopped itself (any other end fails the test)."""
+        assert self.proc is not None
+        if self.proc.poll() is not None:
+            assert "ended early" in self.stderr(), self.stderr()
+            raise _EndedEarly(self.stderr())
+
     def __enter__(self) -> _LiveRig:
         try:
-            for k in range(self.tries):
-                if self._start(self.tmp_path / f"try{k}"):
-                    return self
-                self.tried.append(self.stderr())
-                assert "ended early" in self.tried[-1], self.tried
+            self._start()
         except BaseException:
             self.__exit__()
             raise
-        raise AssertionError(f"the rig never went ACTIVE in {self.tries} tries: {self.tried}")
+        return self
 
-    def _start(self, where: Path) -> bool:
-        """One dry run: True once it is ACTIVE, False if it ended before that."""
+    def _start(self) -> None:
         import time
 
         from rig.bus import RigClient
 
-        where.mkdir()
-        cfg_path = _cfg(where)
-        self.cfg = load_config(cfg_path)
-        self.log, self.err_path = where / "rig.mcap", where / "rig.err"
         with self.err_path.open("wb") as err:
             # 120 s: ended by SIGINT, so a loaded machine cannot end it first.
             self.proc = subprocess.Popen(
-                realtime_command(120, cfg_path, self.log),
+                realtime_command(120, self.cfg_path, self.log),
                 stdout=subprocess.DEVNULL,
                 stderr=err,
-                cwd=where,
+                cwd=self.where,
             )
         deadline = time.monotonic() + 60
         while self.client is None:
-            if self.proc.poll() is not None:
-                return False
+            self.raise_if_ended()
             assert time.monotonic() < deadline, ("no bus", self.stderr())
             try:
                 self.client = RigClient(self.cfg.bus, self.cfg.rig.id)
@@ -191,37 +197,18 @@ class _LiveRig:
                 time.sleep(0.3)
         status: dict[str, Any] | None = None
         while status is None or status.get("mode") != "ACTIVE":
-            if self.proc.poll() is not None:
-                self.client.close()
-                self.client = None
-                return False
+            self.raise_if_ended()
             assert time.monotonic() < deadline, (status, self.stderr())
             status = self.client.status(timeout_s=0.5)
             time.sleep(0.2)
-        return True
-
-    def stop(self) -> None:
-        """SIGINT (the rig e-stops and closes its log), and wait for the process."""
-        assert self.proc is not None
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-        self.proc.wait(60)
 
     def __exit__(self, *exc: object) -> None:
         if self.client is not None:
             self.client.close()
         if self.proc is not None:
-            self.stop()
-
-
-def _ended_itself(rig: _LiveRig) -> bool:
-    """The dry run ended on its own, not by the test's SIGINT: a FAILSAFE on a starved machine
-    (it says why on stderr; any other end fails the test)."""
-    assert rig.proc is not None
-    if rig.proc.poll() is None:
-        return False
-    assert "ended early" in rig.stderr(), rig.stderr()
-    return True
+            if self.proc.poll() is None:
+                self.proc.send_signal(signal.SIGINT)  # the rig e-stops and closes its log
+            self.proc.wait(60)
 
 
 def test_commands_and_telemetry_over_the_bus_during_a_realtime_run(tmp_path: Path) -> None:
@@ -229,34 +216,33 @@ def test_commands_and_telemetry_over_the_bus_during_a_realtime_run(tmp_path: Pat
     import time
 
     tried: list[str] = []
-    for k in range(3):  # a run a starved machine stopped before the gust is tried again
-        with _LiveRig(tmp_path / f"run{k}") as rig:
-            seen: dict[str, dict] = {}
-            gust_seen = threading.Event()
+    for k in range(_TRIES):
+        try:
+            with _LiveRig(tmp_path / f"run{k}") as rig:
+                seen: dict[str, dict] = {}
+                gust_seen = threading.Event()
 
-            def on_message(
-                topic: str, data: dict, seen: dict = seen, ev: threading.Event = gust_seen
-            ) -> None:
-                seen.setdefault(topic, data)
-                if topic == "wind" and abs(data["wind_B_m_s"][0]) > 5.0:
-                    ev.set()
+                def on_message(
+                    topic: str, data: dict, seen: dict = seen, ev: threading.Event = gust_seen
+                ) -> None:
+                    seen.setdefault(topic, data)
+                    if topic == "wind" and abs(data["wind_B_m_s"][0]) > 5.0:
+                        ev.set()
 
-            rig.client.subscribe(["state", "control", "wind"], on_message)
-            ok = rig.client.command("flow_sensing", {"enabled": False})
-            bad = rig.client.command("gains", {"k_R": -5})
-            gust = rig.client.command("gust", {"amplitude_m_s": 10.0, "duration_s": 1.0})
-            # The twin process blows the gust on its own clock: wait for the estimate to
-            # follow (a starved machine can be seconds late), then stop the rig.
-            deadline = time.monotonic() + 20
-            while not gust_seen.wait(0.2) and time.monotonic() < deadline:
-                if _ended_itself(rig):
-                    break
-            if not gust_seen.is_set() and _ended_itself(rig):
-                tried.append(rig.stderr())
-                continue
-        break
+                rig.client.subscribe(["state", "control", "wind"], on_message)
+                ok = rig.client.command("flow_sensing", {"enabled": False})
+                bad = rig.client.command("gains", {"k_R": -5})
+                gust = rig.client.command("gust", {"amplitude_m_s": 10.0, "duration_s": 1.0})
+                # The twin process blows the gust on its own clock: wait for the estimate to
+                # follow (a starved machine can be seconds late), then stop the rig.
+                deadline = time.monotonic() + 20
+                while not gust_seen.wait(0.2) and time.monotonic() < deadline:
+                    rig.raise_if_ended()
+            break
+        except _EndedEarly as err:
+            tried.append(str(err))
     else:
-        raise AssertionError(f"every dry run ended before the gust: {tried}")
+        raise AssertionError(f"every dry run ended early: {tried}")
     assert ok.accepted and ok.mode == "ACTIVE"
     assert not bad.accepted and "gains.k_R" in bad.reason
     assert gust.accepted, gust.reason
@@ -278,49 +264,50 @@ async def test_dashboard_against_a_real_rig_over_zenoh(tmp_path: Path) -> None:
     from rig.dash.widgets import ModePanel
 
     tried: list[str] = []
-    for k in range(3):  # a run a starved machine stopped before the dashboard drew it: again
-        # Patient watchdogs (see _cfg): what is tested is the dashboard.
-        with _LiveRig(tmp_path / f"run{k}") as rig:
-            proc = rig.proc
-            assert proc is not None
-            app = DashApp(ZenohLink(rig.client), rig.cfg.rig.id, dry_run=True)
-            async with app.run_test(size=(120, 40)) as pilot:
-                panel = app.query_one(ModePanel)
-                deadline = time.monotonic() + 40  # each phase has its own allowance
-                # ACTIVE, or FAILSAFE if a loaded machine starved the twin since: either way
-                # the dashboard follows the rig's own transitions, and the e-stop works from
-                # both.
-                while panel.view.mode not in ("ACTIVE", "FAILSAFE") and not _ended_itself(rig):
-                    assert time.monotonic() < deadline, (panel.view.mode, rig.stderr())
-                    await pilot.pause(0.2)
-                if panel.view.mode not in ("ACTIVE", "FAILSAFE"):
-                    tried.append(rig.stderr())
-                    continue
-                assert panel.view.link == "live"
-                self_stopped = panel.view.mode == "FAILSAFE"  # then the dry run ends by itself
-                if not self_stopped:
-                    await pilot.press("space")  # E-STOP
-                    deadline = time.monotonic() + 20
-                    while panel.view.mode != "ESTOP":
-                        if proc.poll() is not None:
-                            # The dry run ends itself on the e-stop, at times before the
-                            # dashboard has drawn it: the log below says whether it landed.
-                            break
-                        assert time.monotonic() < deadline, panel.view.mode
+    for k in range(_TRIES):
+        try:
+            # Patient watchdogs (see _cfg): what is tested is the dashboard.
+            with _LiveRig(tmp_path / f"run{k}") as rig:
+                proc = rig.proc
+                assert proc is not None
+                app = DashApp(ZenohLink(rig.client), rig.cfg.rig.id, dry_run=True)
+                async with app.run_test(size=(120, 40)) as pilot:
+                    panel = app.query_one(ModePanel)
+                    deadline = time.monotonic() + 40  # each phase has its own allowance
+                    # ACTIVE, or FAILSAFE if a loaded machine starved the twin since: either
+                    # way the dashboard follows the rig's own transitions, and the e-stop
+                    # works from both.
+                    while panel.view.mode not in ("ACTIVE", "FAILSAFE"):
+                        rig.raise_if_ended()
+                        assert time.monotonic() < deadline, (panel.view.mode, rig.stderr())
                         await pilot.pause(0.2)
-        events = [m.data for m in iter_messages(rig.log, ["events"])]
-        estops = [e for e in events if e["mode"] == "ESTOP" and e["kind"] == "transition"]
-        failsafe = [e for e in events if e["mode"] == "FAILSAFE" and e["kind"] == "transition"]
-        if self_stopped or estops or not failsafe:
+                    assert panel.view.link == "live"
+                    self_stopped = panel.view.mode == "FAILSAFE"  # the run ends by itself
+                    if not self_stopped:
+                        await pilot.press("space")  # E-STOP
+                        deadline = time.monotonic() + 20
+                        while panel.view.mode != "ESTOP":
+                            if proc.poll() is not None:
+                                # The dry run ends itself on the e-stop, at times before the
+                                # dashboard has drawn it: the log below says whether it landed.
+                                break
+                            assert time.monotonic() < deadline, panel.view.mode
+                            await pilot.pause(0.2)
+            events = [m.data for m in iter_messages(rig.log, ["events"])]
+            estops = [e for e in events if e["mode"] == "ESTOP" and e["kind"] == "transition"]
+            fails = [e for e in events if e["mode"] == "FAILSAFE" and e["kind"] == "transition"]
+            if not (self_stopped or estops or not fails):
+                raise _EndedEarly(rig.stderr())  # starved into FAILSAFE before the key landed
             break
-        tried.append(rig.stderr())  # starved into FAILSAFE between the draw and the key
+        except _EndedEarly as err:
+            tried.append(str(err))
     else:
-        raise AssertionError(f"every dry run ended before the dashboard drew it: {tried}")
+        raise AssertionError(f"every dry run ended early: {tried}")
     controls = [m.data for m in iter_messages(rig.log, ["control"])]
     if self_stopped:
         # The supervisor's own stop (a starved twin: the IMU watchdog; a starved loop let the
         # stand tilt past its envelope once here): the motors were stopped.
-        assert failsafe and controls[-1]["thrust_cmd_N"] == [0.0, 0.0, 0.0, 0.0], failsafe
+        assert fails and controls[-1]["thrust_cmd_N"] == [0.0, 0.0, 0.0, 0.0], fails
         return
     assert estops, [e["reason"] for e in events if e["kind"] == "transition"]
     estop = estops[0]
