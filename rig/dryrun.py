@@ -199,6 +199,21 @@ def _attachments(cfg: RigConfig) -> dict[str, bytes]:
     return {}
 
 
+def recorder_options(
+    cfg: RigConfig, mode: str, revision: Callable[[], str] | None = None
+) -> dict[str, Any]:
+    """What a run's :class:`rig.recorder.Recorder` is made with, wherever it records (the I/O
+    process, an inline sink, the compiled re-run's log): the configured chunk size, frame
+    rate and encoding, the run's metadata (:func:`log_metadata`) and attachments."""
+    return {
+        "chunk_size": cfg.log.chunk_size_bytes,
+        "metadata": log_metadata(cfg, mode, revision),
+        "attachments": _attachments(cfg),
+        "tf_rate_hz": cfg.log.tf_rate_hz,
+        "encoding": cfg.log.encoding,
+    }
+
+
 def open_sink(
     cfg: RigConfig,
     log_path: Path | None,
@@ -216,24 +231,13 @@ def open_sink(
     if inline:
         if log_path is None:
             return None
-        return InlineSink.open(
-            log_path,
-            chunk_size=cfg.log.chunk_size_bytes,
-            metadata=log_metadata(cfg, mode),
-            attachments=_attachments(cfg),
-            tf_rate_hz=cfg.log.tf_rate_hz,
-            encoding=cfg.log.encoding,
-        )
+        return InlineSink.open(log_path, **recorder_options(cfg, mode))
     return ProcessSink(
         log_path,
-        chunk_size=cfg.log.chunk_size_bytes,
-        metadata=log_metadata(cfg, mode),
-        attachments=_attachments(cfg),
+        **recorder_options(cfg, mode),
         block_when_full=block,
         bus=cfg.bus if bus else None,
         rig_id=cfg.rig.id,
-        tf_rate_hz=cfg.log.tf_rate_hz,
-        encoding=cfg.log.encoding,
         # Live runs log epoch nanoseconds; lockstep runs log simulated time from 0.
         log_time_offset_ns=0
         if mode in ("lockstep", "rerun")

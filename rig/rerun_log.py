@@ -545,19 +545,12 @@ def write_log(
     """Write the re-run's log at ``path`` (as ``open_sink(cfg, path, "rerun")`` would), a
     block of ticks at a time; ``revision``: its git revision's (dryrun.git_revision_started).
     Its one caller, the compiled re-run, has the cyclic collector paused (replay.gc_paused)."""
-    from rig.dryrun import _attachments, log_metadata
+    from rig.dryrun import recorder_options
 
     assert run.imu is not None
     m = len(run.imu)
     try:
-        rec = Recorder(
-            path,
-            chunk_size=cfg.log.chunk_size_bytes,
-            metadata=log_metadata(cfg, "rerun", revision),
-            attachments=_attachments(cfg),
-            tf_rate_hz=cfg.log.tf_rate_hz,
-            encoding=cfg.log.encoding,
-        )
+        rec = Recorder(path, **recorder_options(cfg, "rerun", revision))
     except OSError as err:
         raise LogError(f"{path}: cannot write the re-run's log: {err}") from err
     try:
