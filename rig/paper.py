@@ -26,7 +26,7 @@ from rig.config import RigConfig
 from rig.dryrun import run_lockstep
 from rig.experiment import cancel_on_failure
 from rig.report import RunData, _pyplot, load_run, summarize
-from rig.scenario import load_scenario
+from rig.scenario import Scenario, load_scenario
 from sim import flapping
 from sim.wind import build_wind
 
@@ -122,14 +122,10 @@ def fig3(cfg: RigConfig, out: Path) -> None:
     plt.close(fig)
 
 
-def _run_scenario(cfg: RigConfig, name: str, log: str, inline_sink: bool) -> str:
+def _run_scenario(sc: Scenario, log: Path, inline_sink: bool) -> None:
     """One paper scenario in lockstep, logged to ``log`` (in a worker process, the sink is
     inline: the worker is the parallelism)."""
-    sc = load_scenario(scenario_dir() / f"{name}.toml", cfg)
-    asyncio.run(
-        run_lockstep(sc.config, sc.duration_s, Path(log), scenario=sc, inline_sink=inline_sink)
-    )
-    return name
+    asyncio.run(run_lockstep(sc.config, sc.duration_s, log, scenario=sc, inline_sink=inline_sink))
 
 
 def reproduce(
@@ -145,8 +141,8 @@ def reproduce(
     scenario); 1 runs them one after another in this process."""
     cfg = cfg or RigConfig()
     names = (*GUST, *RATES)  # the 10 s runs first: the 3 s ones fill in behind them
-    for name in names:  # a broken scenario file fails before any CPU is spent
-        load_scenario(scenario_dir() / f"{name}.toml", cfg)
+    # All loaded first: a broken scenario file fails before any CPU is spent.
+    scenarios = {name: load_scenario(scenario_dir() / f"{name}.toml", cfg) for name in names}
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
@@ -156,22 +152,22 @@ def reproduce(
         result["fig2"] = fig2(cfg, out)
         fig3(cfg, out)
         for name in names:
-            _run_scenario(cfg, name, str(logs / f"{name}.mcap"), False)
+            _run_scenario(scenarios[name], logs / f"{name}.mcap", False)
             if progress is not None:
                 progress(name)
     else:
         import multiprocessing as mp
 
         with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("spawn")) as pool:
-            futs: list[Future[str]] = [
-                pool.submit(_run_scenario, cfg, name, str(logs / f"{name}.mcap"), True)
+            futs: list[Future[None]] = [
+                pool.submit(_run_scenario, scenarios[name], logs / f"{name}.mcap", True)
                 for name in names
             ]
             cancel_on_failure(futs)
             result["fig2"] = fig2(cfg, out)
             fig3(cfg, out)
-            for fut in futs:
-                name = fut.result()
+            for name, fut in zip(names, futs, strict=True):
+                fut.result()
                 if progress is not None:
                     progress(name)
     runs = {name: load_run(logs / f"{name}.mcap", name) for name in names}
