@@ -212,6 +212,14 @@ class ImuDriver(Device):
         that receive between reads say so; the default knows of none."""
         return False
 
+    def take_waiting(self) -> bool:
+        """Read what waits on the port now, if anything does, as the driver's own reader
+        would (with ``on_sample`` set, a completed sample's tick runs from here); True if it
+        read. For a caller about to do other work on the same thread (decoding a CAN burst),
+        so that an IMU frame that arrived meanwhile is not left waiting behind it. The
+        default has no port to look at."""
+        return False
+
     @abc.abstractmethod
     async def _read_internal(self) -> ImuSample: ...
 

@@ -257,7 +257,9 @@ class LiveRunner:
         # descriptor: the probes and the ESCs may share a bus), but never ahead of a tick whose
         # IMU sample is in.
         readers = loop.readable_fds()
-        receiving = _Receivers(aloop, loop.imu.sample_waiting, loop.fuse_received_probes)
+        receiving = _Receivers(
+            aloop, loop.imu.sample_waiting, loop.fuse_received_probes, loop.imu.take_waiting
+        )
         polled_in_tick, loop.poll_probes_in_tick = loop.poll_probes_in_tick, False
         for fd, calls in readers.items():
             aloop.add_reader(fd, receiving.on_readable, calls)
@@ -332,39 +334,58 @@ async def _let_queued_signals_run() -> None:
 
 
 class _Receivers:
-    """The CAN readers' callback. A reader that becomes ready in the same loop iteration as
-    an IMU sample would otherwise decode its frames (a burst of four probe or ESC transfers,
-    up to a few hundred µs) between the sample's arrival and its tick, inside the tick's
-    latency. While a sample waits, the decoding is queued behind the tick instead: the tick's
-    task was woken first, so it runs (and commands the ESCs) before the frames are decoded,
-    which then reach the next tick. After each receive, ``after`` runs (the Loop fuses the
-    probe samples it brought)."""
+    """The CAN readers' callback. The IMU comes first: a burst of probe and ESC transfers
+    (four of each; their decoding took 0.5 ms at p90 and 1 ms at p99 in a real-time dry run
+    here) must not stand between an IMU frame and its tick.
+
+    - A reader that becomes ready in the same loop iteration as an IMU sample would decode
+      its frames between the sample's arrival and its tick. While a sample waits, the
+      decoding is queued behind the tick instead: the tick's task was woken first, so it runs
+      (and commands the ESCs) before the frames are decoded, which then reach the next tick.
+    - Before each reader's call, and before ``after``, ``take_imu`` reads an IMU frame that
+      arrived while the last one ran (:meth:`drivers.base.ImuDriver.take_waiting`): its tick
+      runs from there when the driver delivers directly, or the rest is queued behind it.
+      Without this the frame waited in the port until the burst was decoded, unseen by the
+      latency figures (the frame is stamped when read), and a frame kept past the next one
+      was read with it, stamped a period back, and delayed that one's tick too.
+
+    After the calls, ``after`` runs (the Loop fuses the probe samples they brought)."""
 
     def __init__(
         self,
         aloop: asyncio.AbstractEventLoop,
         imu_waiting: Callable[[], bool],
         after: Callable[[], None],
+        take_imu: Callable[[], bool] = lambda: False,
     ) -> None:
         self.aloop = aloop
         self.imu_waiting = imu_waiting
         self.after = after
+        self.take_imu = take_imu
         self.active = True
         self.deferred = 0
         """Times a reader waited for a tick (for tests and diagnostics)."""
+        self.imu_first = 0
+        """Times an IMU frame was read before a reader's call (for tests and diagnostics)."""
 
     def on_readable(self, calls: list[Callable[[], object]]) -> None:
-        if self.imu_waiting():
-            self.deferred += 1
-            self.aloop.call_soon(self._receive, calls)
-            return
-        self._receive(calls)
+        self._receive(calls, 0, True)
 
-    def _receive(self, calls: list[Callable[[], object]]) -> None:
+    def _receive(self, calls: list[Callable[[], object]], start: int, may_defer: bool) -> None:
+        """``calls[start:]``, then ``after``. Queued behind a waiting sample's tick once at
+        most (``may_defer``): a sample nobody reads yet (the runner is not in read()) must
+        not keep the readers going round the event loop."""
         if not self.active:  # the run ended while this waited: the devices are closing
             return
-        for call in calls:
-            call()
+        for i in range(start, len(calls) + 1):
+            if self.take_imu():
+                self.imu_first += 1
+            if may_defer and self.imu_waiting():
+                self.deferred += 1
+                self.aloop.call_soon(self._receive, calls, i, False)
+                return
+            if i < len(calls):
+                calls[i]()
         self.after()
 
 

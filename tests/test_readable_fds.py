@@ -165,3 +165,114 @@ def test_the_vectornav_driver_says_when_a_sample_waits() -> None:
         imu._fd = None
         os.close(r)
         os.close(w)
+
+
+def test_an_imu_frame_that_arrives_during_a_can_burst_is_ticked_before_the_rest() -> None:
+    """Before each reader's call (and before the fusion) the receivers read an IMU frame
+    that arrived meanwhile: delivered directly, its tick runs there, between the calls,
+    instead of after the whole burst; nothing arrived, nothing is read."""
+    from rig.live import _Receivers
+
+    order: list[str] = []
+    arrived: list[str] = []  # an IMU frame on the port, read by the next take
+
+    def take() -> bool:
+        if not arrived:
+            return False
+        order.append(arrived.pop())  # the tick, from the IMU driver's reader
+        return True
+
+    def probes() -> None:
+        order.append("probes")
+        arrived.append("tick")  # came in while the probes decoded
+
+    aloop = asyncio.new_event_loop()
+    try:
+        rx = _Receivers(aloop, lambda: False, lambda: order.append("fuse"), take)
+        rx.on_readable([probes, lambda: order.append("escs")])
+        assert order == ["probes", "tick", "escs", "fuse"]
+        assert rx.imu_first == 1 and rx.deferred == 0
+        order.clear()
+        rx.on_readable([lambda: order.append("escs")])
+        assert order == ["escs", "fuse"] and rx.imu_first == 1
+    finally:
+        aloop.close()
+
+
+async def test_a_queued_imu_sample_read_during_a_burst_puts_the_rest_behind_its_tick() -> None:
+    """A driver that queues its samples for read(): once the frame read between two calls is
+    queued, the remaining calls wait for the tick it woke (once: the resumed calls do not
+    wait again, even if nobody has read the sample yet)."""
+    from rig.live import _Receivers
+
+    aloop = asyncio.get_running_loop()
+    order: list[str] = []
+    queued: list[bool] = [False]
+    arrived = [False]
+    tick = aloop.create_future()
+    tick.add_done_callback(lambda _f: order.append("tick"))
+
+    def take() -> bool:
+        if not arrived[0]:
+            return False
+        arrived[0] = False
+        queued[0] = True
+        tick.set_result(None)  # the reader wakes the tick's task (scheduled now)
+        return True
+
+    def probes() -> None:
+        order.append("probes")
+        arrived[0] = True
+
+    rx = _Receivers(aloop, lambda: queued[0], lambda: order.append("fuse"), take)
+    rx.on_readable([probes, lambda: order.append("escs")])
+    assert order == ["probes"] and rx.imu_first == 1 and rx.deferred == 1
+    await asyncio.sleep(0.01)
+    assert order == ["probes", "tick", "escs", "fuse"]  # the sample is still queued
+
+
+def test_the_vectornav_driver_reads_a_waiting_frame_on_request() -> None:
+    """take_waiting reads what is on the port (a sample completes and is delivered as by the
+    reader callback) and says whether there was anything; an empty port is left alone. The
+    reader callback the event loop still runs for the readiness take_waiting consumed finds
+    an empty port, whose read gives b"" (a tty with VMIN = VTIME = 0, as pyserial sets it):
+    not the end of file of a device that is gone."""
+    import os
+    import termios
+    import tty
+
+    from drivers.vectornav.driver import VectorNavImu
+    from drivers.vectornav.protocol import encode_common
+
+    quat_rate_accel = (1 << 4) | (1 << 5) | (1 << 8)
+    fields = {"quaternion_xyzw": (0, 0, 0, 1), "angular_rate_rad_s": (0.1, 0, 0)}
+    frame = encode_common({**fields, "accel_m_s2": (0, 0, -9.81)}, quat_rate_accel)
+    imu = VectorNavImu("imu", ManualClock(0), VectorNavImu.Config(port="/dev/null"))
+    got: list[Any] = []
+    assert not imu.take_waiting()  # not open: no port
+    master, port = os.openpty()
+    try:
+        tty.setraw(port)
+        attrs = termios.tcgetattr(port)
+        attrs[6][termios.VMIN] = 0
+        attrs[6][termios.VTIME] = 0
+        termios.tcsetattr(port, termios.TCSANOW, attrs)
+        os.set_blocking(port, False)
+        imu._fd = port
+        imu.on_sample = got.append
+        assert not imu.take_waiting() and got == []
+        os.write(master, frame)
+        time.sleep(0.05)  # through the pty
+        assert imu.take_waiting()
+        assert len(got) == 1 and got[0].omega_B_rad_s[0] == np.float32(0.1)
+        imu._on_readable()  # the event loop's call for the readiness consumed above
+        assert imu.stats.port_losses == 0 and imu._fd == port
+        assert not imu.take_waiting() and len(got) == 1
+        os.write(master, frame)
+        time.sleep(0.05)
+        imu._on_readable()  # the ordinary path
+        assert len(got) == 2 and imu.stats.port_losses == 0
+    finally:
+        imu._fd = None
+        os.close(port)
+        os.close(master)

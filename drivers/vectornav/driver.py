@@ -48,6 +48,7 @@ import asyncio
 import contextlib
 import errno
 import os
+import select
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -298,6 +299,9 @@ class VectorNavImu(ImuDriver):
         self._loop: asyncio.AbstractEventLoop | None = None
         self._serial: serial.Serial | None = None
         self._fd: int | None = None
+        self._taken = False
+        """take_waiting read the port since the reader callback last ran: the event loop may
+        still run the callback for readiness it saw before that read."""
         self._waiter: asyncio.Future[None] | None = None
         self._reply: asyncio.Future[RegisterReply | ErrorReply | None] | None = None
         self._reply_register = -1
@@ -372,6 +376,12 @@ class VectorNavImu(ImuDriver):
         fd = self._fd
         if fd is None:
             return
+        if self._taken:
+            # A serial port read with nothing in it returns b"" (VMIN = VTIME = 0), which
+            # below means the device is gone: after take_waiting, look before reading.
+            self._taken = False
+            if not _readable_now(fd):
+                return
         try:
             data = os.read(fd, _READ_CHUNK)
         except (BlockingIOError, InterruptedError):
@@ -559,6 +569,14 @@ class VectorNavImu(ImuDriver):
     def sample_waiting(self) -> bool:
         return bool(self._queue)
 
+    def take_waiting(self) -> bool:
+        fd = self._fd
+        if fd is None or not _readable_now(fd):
+            return False
+        self._on_readable()
+        self._taken = True
+        return True
+
     async def _read_internal(self) -> ImuSample:
         q = self._queue
         if q:
@@ -595,6 +613,15 @@ class VectorNavImu(ImuDriver):
             self._last_reconfigure = now_s
             self.stats.reconfigures += 1
             self._send_configuration()
+
+
+def _readable_now(fd: int) -> bool:
+    """Whether a read of ``fd`` would return at once (data, end of file or an error)."""
+    try:
+        ready, _, _ = select.select([fd], [], [], 0)
+    except (OSError, ValueError):
+        return True  # closed under us: the read says what happened
+    return bool(ready)
 
 
 def _wake(fut: asyncio.Future[Any]) -> None:
