@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import base64
 import itertools
+import json
 import os
 import statistics
 import subprocess
@@ -113,6 +114,20 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
         f"  missed IMU samples {missed}  reads of 2+ frames {bursts}  {end}"
         f"\n    {_stall_line(stalls, gaps, witnesses, ctl[0].log_time_ns * 1e-9)}"
         f"\n    {_window_line([m.log_time_ns * 1e-9 for m in ctl], lat, witnesses)}"
+        f"\n    {_before_can_line(p.stdout, len(imu))}"
+    )
+
+
+def _before_can_line(stdout: str, frames: int) -> str:
+    """How many IMU frames the CAN readers read first (the run's --json summary), of the
+    ``frames`` the log holds."""
+    try:
+        n = json.loads(stdout.strip().splitlines()[-1])["imu_reads_before_can"]
+    except (IndexError, KeyError, ValueError):
+        return "IMU frames read by the CAN readers before decoding: n/a (no summary)"
+    return (
+        f"IMU reads by the CAN readers before decoding: {n}, against {frames} IMU frames"
+        f" logged ({100.0 * n / max(1, frames):.1f} %)"
     )
 
 

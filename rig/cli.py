@@ -686,6 +686,9 @@ def _realtime_sim(
         "period_jitter_ms": st.period_jitter_ms,
         "missed_imu": st.missed_imu,
         "overruns": st.overruns,
+        # How often the CAN readers read an IMU frame that had come in before decoding
+        # (rig.live._Receivers): of the run, not the window.
+        "imu_reads_before_can": res.imu_before_can,
     }
     s.close()
     if args.json:

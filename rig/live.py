@@ -42,6 +42,11 @@ class LiveResult:
     gos: tuple[SummaryTracker, ...] = ()
     """The figures of each go (:attr:`rig.runtime.Loop.gos`; none if the stand was never
     ACTIVE)."""
+    imu_before_can: int = 0
+    """IMU reads made by the CAN readers' callback before a call (an IMU frame that had
+    arrived was read first; see :class:`_Receivers`)."""
+    can_deferred: int = 0
+    """CAN receives queued behind the tick of a waiting IMU sample."""
 
 
 class LiveRunner:
@@ -310,6 +315,8 @@ class LiveRunner:
             final_mode=sup.mode.value,
             error=error,
             gos=tuple(g for g in self.loop.gos if g.ticks),
+            imu_before_can=receiving.imu_first,
+            can_deferred=receiving.deferred,
         )
         if error is not None and not isinstance(error, (KeyboardInterrupt, asyncio.CancelledError)):
             raise error

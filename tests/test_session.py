@@ -118,6 +118,9 @@ def test_realtime_dry_run_over_pty_and_slcan(tmp_path: Path) -> None:
         # The summary's latency is the loop statistics' window, and says so.
         assert 0 < out["latency_window_ticks"] <= out["ticks"]
         assert 0 < out["latency_p50_us"] <= out["latency_max_us"]
+        # The CAN readers read IMU frames that came in before their decoding, some of the
+        # time (the probes' and ESCs' frames follow the IMU's from the same twin step).
+        assert 0 < out["imu_reads_before_can"] < out["ticks"]
     else:
         # A loaded 2-core machine can starve the twin process for longer than the IMU timeout:
         # then the supervisor must have stopped the motors for exactly that reason.
