@@ -688,7 +688,7 @@ def _realtime_sim(
         "overruns": st.overruns,
         # How often the CAN readers read an IMU frame that had come in before decoding
         # (rig.live._Receivers): of the run, not the window.
-        "imu_reads_before_can": res.imu_before_can,
+        "imu_reads_before_can": res.imu_reads_before_can,
     }
     s.close()
     if args.json:

@@ -42,7 +42,7 @@ class LiveResult:
     gos: tuple[SummaryTracker, ...] = ()
     """The figures of each go (:attr:`rig.runtime.Loop.gos`; none if the stand was never
     ACTIVE)."""
-    imu_before_can: int = 0
+    imu_reads_before_can: int = 0
     """IMU reads made by the CAN readers' callback before a call (an IMU frame that had
     arrived was read first; see :class:`_Receivers`)."""
     can_deferred: int = 0
@@ -315,7 +315,7 @@ class LiveRunner:
             final_mode=sup.mode.value,
             error=error,
             gos=tuple(g for g in self.loop.gos if g.ticks),
-            imu_before_can=receiving.imu_first,
+            imu_reads_before_can=receiving.imu_reads_before_can,
             can_deferred=receiving.deferred,
         )
         if error is not None and not isinstance(error, (KeyboardInterrupt, asyncio.CancelledError)):
@@ -372,7 +372,7 @@ class _Receivers:
         self.active = True
         self.deferred = 0
         """Times a reader waited for a tick (for tests and diagnostics)."""
-        self.imu_first = 0
+        self.imu_reads_before_can = 0
         """Times an IMU frame was read before a reader's call (for tests and diagnostics)."""
 
     def on_readable(self, calls: list[Callable[[], object]]) -> None:
@@ -386,7 +386,7 @@ class _Receivers:
             return
         for i in range(start, len(calls) + 1):
             if self.take_imu():
-                self.imu_first += 1
+                self.imu_reads_before_can += 1
             if may_defer and self.imu_waiting():
                 self.deferred += 1
                 self.aloop.call_soon(self._receive, calls, i, False)

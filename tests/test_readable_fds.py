@@ -191,10 +191,10 @@ def test_an_imu_frame_that_arrives_during_a_can_burst_is_ticked_before_the_rest(
         rx = _Receivers(aloop, lambda: False, lambda: order.append("fuse"), take)
         rx.on_readable([probes, lambda: order.append("escs")])
         assert order == ["probes", "tick", "escs", "fuse"]
-        assert rx.imu_first == 1 and rx.deferred == 0
+        assert rx.imu_reads_before_can == 1 and rx.deferred == 0
         order.clear()
         rx.on_readable([lambda: order.append("escs")])
-        assert order == ["escs", "fuse"] and rx.imu_first == 1
+        assert order == ["escs", "fuse"] and rx.imu_reads_before_can == 1
     finally:
         aloop.close()
 
@@ -226,7 +226,7 @@ async def test_a_queued_imu_sample_read_during_a_burst_puts_the_rest_behind_its_
 
     rx = _Receivers(aloop, lambda: queued[0], lambda: order.append("fuse"), take)
     rx.on_readable([probes, lambda: order.append("escs")])
-    assert order == ["probes"] and rx.imu_first == 1 and rx.deferred == 1
+    assert order == ["probes"] and rx.imu_reads_before_can == 1 and rx.deferred == 1
     await asyncio.sleep(0.01)
     assert order == ["probes", "tick", "escs", "fuse"]  # the sample is still queued
 
