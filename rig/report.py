@@ -53,20 +53,21 @@ class RunData:
 
 
 class _Span:
-    """One ACTIVE span's series, as they are read."""
+    """One ACTIVE span's series: lists as they are read message by message, arrays where
+    they come from whole columns (:func:`_spans_from_columns`)."""
 
     def __init__(self) -> None:
-        self.t: list[float] = []
-        self.psi: list[float] = []
-        self.err: list[float] = []
-        self.thr: list[Any] = []
-        self.dem: list[Any] = []
-        self.sat: list[Any] = []
-        self.l1: list[float] = []
-        self.p2: list[float] = []
-        self.wt: list[float] = []
-        self.we: list[Any] = []
-        self.wtrue: list[Any] = []
+        self.t: Any = []
+        self.psi: Any = []
+        self.err: Any = []
+        self.thr: Any = []
+        self.dem: Any = []
+        self.sat: Any = []
+        self.l1: Any = []
+        self.p2: Any = []
+        self.wt: Any = []
+        self.we: Any = []
+        self.wtrue: Any = []
 
 
 def load_runs(path: str | Path, name: str | None = None) -> list[RunData]:
@@ -192,53 +193,53 @@ def _spans_from_columns(p: Path) -> tuple[list[_Span], list[dict[str, Any]]] | N
     """What :func:`_spans_from_messages` reads, from whole topics at once
     (:func:`rig.logcolumns.read_columns`): a tick's control and wind messages go with its
     state message by their ``seq``, as the loop puts them after it. None for a log this
-    reader does not take (no complete indexes, other fields, a ``seq`` that does not rise)."""
+    reader does not take (no complete indexes, other fields, a ``seq`` that does not rise).
+
+    The series are cut out of the topics' columns: numpy arrays of a CDR log (no record is
+    built), the records' values of a JSON one (None, JSON's NaN, becomes NaN either way).
+    Built record by record, a 10-minute CDR log's report took 33 s and 1.3 GB."""
     try:
         cols = read_columns(p, tuple(_DECODERS), _DECODERS)  # LogError if there is no file
     except (msgspec.ValidationError, msgspec.DecodeError, CdrError):
         return None  # read message by message: its errors name the channel
     if cols is None:
         return None
-    states = cols["state"].recs
-    seqs = np.fromiter((r.seq for r in states), dtype=np.int64, count=len(states))
+
+    def col(topic: str, name: str, dtype: Any = float) -> Any:
+        return np.asarray(cols[topic].column(name), dtype=dtype)
+
+    seqs = col("state", "seq", np.int64)
     if seqs.size > 1 and not bool(np.all(seqs[1:] > seqs[:-1])):
         return None
-    active = np.fromiter((r.mode == "ACTIVE" for r in states), dtype=bool, count=len(states))
+    mode = cols["state"].column("mode")
+    active = np.fromiter((m == "ACTIVE" for m in mode), dtype=bool, count=len(mode))
     starts = active & ~np.concatenate(([False], active[:-1]))
     span_of = np.where(active, np.cumsum(starts) - 1, -1)
     spans = [_Span() for _ in range(int(starts.sum()))]
 
-    def owners(recs: list[Any]) -> Any:
-        """The span of each record: that of the state message with its seq (-1: none)."""
+    def owners(topic: str) -> Any:
+        """The span of each message: that of the state message with its seq (-1: none)."""
+        s = col(topic, "seq", np.int64)
         if not len(seqs):
-            return np.full(len(recs), -1)
-        s = np.fromiter((r.seq for r in recs), dtype=np.int64, count=len(recs))
+            return np.full(len(s), -1)
         at = np.minimum(np.searchsorted(seqs, s), len(seqs) - 1)
         return np.where(seqs[at] == s, span_of[at], -1)
 
-    for i, k in enumerate(span_of.tolist()):
-        if k >= 0:
-            sp, r = spans[k], states[i]
-            sp.t.append(r.t_s)
-            sp.psi.append(r.psi)
-            sp.err.append(r.error_angle_deg)
-    controls = cols["control"].recs
-    for i, k in enumerate(owners(controls).tolist()):
-        if k >= 0:
-            sp, c = spans[k], controls[i]
-            sp.thr.append(c.thrust_cmd_N)
-            sp.dem.append(c.thrust_demand_N)
-            sp.sat.append(c.saturated)
-            sp.l1.append(c.lemma1_slack_N)
-            sp.p2.append(c.prop2_slack_N)
-    winds = cols["wind"].recs
-    nan = math.nan
-    for i, k in enumerate(owners(winds).tolist()):
-        if k >= 0:
-            sp, w = spans[k], winds[i]
-            sp.wt.append(w.t_s)
-            sp.we.append(w.wind_B_m_s)
-            sp.wtrue.append([nan if v is None else v for v in w.true_wind_B_m_s])
+    t, psi, err = col("state", "t_s"), col("state", "psi"), col("state", "error_angle_deg")
+    of_control = owners("control")
+    thr, dem = col("control", "thrust_cmd_N"), col("control", "thrust_demand_N")
+    sat = col("control", "saturated", bool)
+    l1, p2 = col("control", "lemma1_slack_N"), col("control", "prop2_slack_N")
+    of_wind = owners("wind")
+    wt, we = col("wind", "t_s"), col("wind", "wind_B_m_s")
+    wtrue = col("wind", "true_wind_B_m_s")
+    for k, sp in enumerate(spans):
+        at = span_of == k
+        sp.t, sp.psi, sp.err = t[at], psi[at], err[at]
+        at = of_control == k
+        sp.thr, sp.dem, sp.sat, sp.l1, sp.p2 = thr[at], dem[at], sat[at], l1[at], p2[at]
+        at = of_wind == k
+        sp.wt, sp.we, sp.wtrue = wt[at], we[at], wtrue[at]
     return spans, list(cols["events"].recs)
 
 
@@ -323,7 +324,7 @@ def _plot_runs(plt: Any, runs: Sequence[RunData], out_dir: Path, prefix: str) ->
 
     fig, ax = plt.subplots(figsize=(8, 4))
     for r in runs:
-        ax.semilogy(r.t_s, np.maximum(r.psi, 1e-16), label=r.name, lw=1.2)
+        ax.semilogy(*_for_plot(r.t_s, np.maximum(r.psi, 1e-16)), label=r.name, lw=1.2)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("Ψ(R, R_d)")
     ax.set_title("Configuration error (Eq. 4)")
@@ -333,7 +334,7 @@ def _plot_runs(plt: Any, runs: Sequence[RunData], out_dir: Path, prefix: str) ->
 
     fig, ax = plt.subplots(figsize=(8, 4))
     for r in runs:
-        ax.plot(r.t_s, r.error_deg, label=r.name, lw=1.2)
+        ax.plot(*_for_plot(r.t_s, r.error_deg), label=r.name, lw=1.2)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("error angle [deg]")
     ax.grid(True, alpha=0.3)
@@ -343,7 +344,7 @@ def _plot_runs(plt: Any, runs: Sequence[RunData], out_dir: Path, prefix: str) ->
     fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
     for j, ax in enumerate(axes.flat):
         for r in runs:
-            ax.plot(r.t_s, r.thrust_N[:, j], label=r.name, lw=1.0)
+            ax.plot(*_for_plot(r.t_s, r.thrust_N[:, j]), label=r.name, lw=1.0)
         r0 = runs[0]
         ax.axhline(r0.max_thrust_N, color="k", ls="--", lw=0.8, label="T_max")
         ax.axhline(r0.nominal_thrust_N, color="0.5", ls=":", lw=0.8, label="T0")
@@ -362,9 +363,13 @@ def _plot_runs(plt: Any, runs: Sequence[RunData], out_dir: Path, prefix: str) ->
             for r in runs:
                 if not len(r.wind_t_s):
                     continue
-                ax.plot(r.wind_t_s, r.wind_est_B[:, i], label=f"{r.name} estimate", lw=1.0)
+                ax.plot(
+                    *_for_plot(r.wind_t_s, r.wind_est_B[:, i]), label=f"{r.name} estimate", lw=1.0
+                )
                 if not drawn_truth and np.isfinite(r.wind_true_B[:, i]).any():
-                    ax.plot(r.wind_t_s, r.wind_true_B[:, i], "k--", lw=1.0, label="true")
+                    ax.plot(
+                        *_for_plot(r.wind_t_s, r.wind_true_B[:, i]), "k--", lw=1.0, label="true"
+                    )
                     drawn_truth = True
             ax.set_ylabel(f"wind b{i + 1} [m/s]")
             ax.grid(True, alpha=0.3)
@@ -374,11 +379,10 @@ def _plot_runs(plt: Any, runs: Sequence[RunData], out_dir: Path, prefix: str) ->
 
     fig, ax = plt.subplots(figsize=(8, 4))
     for r in runs:
-        (line,) = ax.plot(r.t_s, r.lemma1_slack_N, label=f"{r.name} Lemma 1", lw=1.0)
+        (line,) = ax.plot(*_for_plot(r.t_s, r.lemma1_slack_N), label=f"{r.name} Lemma 1", lw=1.0)
         # a run's two margins in one colour, told apart by the line style
         ax.plot(
-            r.t_s,
-            r.prop2_slack_N,
+            *_for_plot(r.t_s, r.prop2_slack_N),
             ls="--",
             color=line.get_color(),
             label=f"{r.name} Prop. 2",
@@ -392,6 +396,32 @@ def _plot_runs(plt: Any, runs: Sequence[RunData], out_dir: Path, prefix: str) ->
     _legend(ax, 7)
     save(fig, "margins")
     return paths
+
+
+# A curve longer than this is drawn as its envelope (_for_plot): the minimum and the maximum
+# of each of PLOT_BINS runs of samples, in their order. A figure is about 1000 pixels wide:
+# two bins a pixel column keep every peak and trough the full curve shows there.
+PLOT_BINS = 2000
+PLOT_FULL_MAX = 10 * PLOT_BINS
+
+
+def _for_plot(t: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """``(t, y)`` to draw: as they are up to PLOT_FULL_MAX samples (a 25 s run at 800 Hz),
+    else the envelope. A 10-minute log's five figures took 16.8 s with every sample drawn.
+    NaN (a value the log did not have) is kept where a bin is all NaN, a gap as before."""
+    n = len(t)
+    if n <= PLOT_FULL_MAX:
+        return t, y
+    size = -(-n // PLOT_BINS)  # samples a bin
+    pad = PLOT_BINS * size - n
+    lo = np.concatenate((np.where(np.isnan(y), np.inf, y), np.full(pad, np.inf)))
+    hi = np.concatenate((np.where(np.isnan(y), -np.inf, y), np.full(pad, -np.inf)))
+    base = np.arange(PLOT_BINS) * size
+    i_lo = base + lo.reshape(PLOT_BINS, size).argmin(axis=1)
+    i_hi = base + hi.reshape(PLOT_BINS, size).argmax(axis=1)
+    at = np.sort(np.stack((i_lo, i_hi), axis=1), axis=1).reshape(-1)
+    at = np.unique(at[at < n])  # a bin's one index when its minimum is its maximum
+    return t[at], y[at]
 
 
 # Entries a legend may have inside the axes; more go beside them, where they hide no curve.

@@ -284,3 +284,35 @@ def test_every_run_has_a_colour_of_its_own(
         assert colours == [to_hex(c) for c in default]
     for fig in figs:
         fig.clf()
+
+
+def test_a_long_curve_is_drawn_as_its_envelope() -> None:
+    """Up to PLOT_FULL_MAX samples a curve is drawn as it is; a longer one as the minimum and
+    the maximum of each of PLOT_BINS runs of samples, in time order: every bin's extremes
+    (so every peak) are drawn, and a bin with no value stays a gap (NaN)."""
+    from rig.report import PLOT_BINS, PLOT_FULL_MAX, _for_plot
+
+    t = np.arange(PLOT_FULL_MAX) * 1e-3
+    y = np.sin(t)
+    assert all(a is b for a, b in zip(_for_plot(t, y), (t, y), strict=True))
+
+    rng = np.random.default_rng(3)
+    n = 480_007  # 10 minutes at 800 Hz, not a multiple of the bins
+    t = np.arange(n) / 800.0
+    y = rng.normal(size=n)
+    y[1000:2000] = np.nan  # a stretch the log had no value for
+    y[123_457] = 40.0  # one spike
+    tp, yp = _for_plot(t, y)
+    assert len(tp) == len(yp) <= 2 * PLOT_BINS
+    assert bool(np.all(np.diff(tp) > 0))
+    assert 40.0 in yp and np.nanmin(yp) == np.nanmin(y)
+    size = -(-n // PLOT_BINS)
+    for b in (0, 1, 7, PLOT_BINS // 2, (n - 1) // size):  # the last holds the rest
+        part = y[b * size : (b + 1) * size]
+        got = yp[(tp >= t[b * size]) & (tp <= t[min(n, (b + 1) * size) - 1])]
+        if np.isnan(part).all():
+            assert np.isnan(got).all()
+        else:
+            assert np.nanmin(part) in got and np.nanmax(part) in got
+    nan_bin = 1500 // size
+    assert np.isnan(yp[(tp >= t[nan_bin * size]) & (tp < t[(nan_bin + 1) * size])]).all()
