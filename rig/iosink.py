@@ -185,6 +185,14 @@ def _exit_text(code: int | None) -> str:
     return f"exited with code {code}"
 
 
+# The topics a real-time sink whose I/O process is far behind keeps when it drops a tick's
+# batch: the supervisor's events (every transition and its reason, an e-stop's too) and
+# calibrations. They are few; they wait for the next batch that is sent. A dashboard beside a
+# starved real-time dry run here put the I/O process that far behind, and the log of a run
+# ended by its e-stop had no event after ACTIVE.
+KEPT_TOPICS = frozenset({"events", "calibration"})
+
+
 class ProcessSink:
     """Hand messages to an I/O process that records and publishes them (see the module doc).
 
@@ -261,6 +269,8 @@ class ProcessSink:
         self._cmd_conn = cmd_r
         self._cmd_buf = bytearray()
         self._topics: dict[tuple[str, type[Any]], int] = {}
+        self._kept: set[int] = set()
+        """Ids of the topics a far-behind sink never drops (KEPT_TOPICS)."""
         self._getters: dict[type[Any], Callable[[Any], Any]] = {}
         # The last class put on each topic, with its id and getter: one lookup per message.
         self._last: dict[str, tuple[type[Any], int, Callable[[Any], Any]]] = {}
@@ -313,6 +323,8 @@ class ProcessSink:
         if tid is None:
             tid = len(self._topics)
             self._topics[key] = tid
+            if topic in KEPT_TOPICS:
+                self._kept.add(tid)
             names = tuple(f.name for f in dataclasses.fields(cls))
             self._getters[cls] = operator.attrgetter(*names)
             self._batch.append((REC_DECLARE, tid, topic, _class_path(cls)))
@@ -332,9 +344,10 @@ class ProcessSink:
             return
         if self._pending and not self.block_when_full and len(self._pending) > PIPE_BYTES:
             # The I/O process is far behind: drop this batch's data rather than grow without
-            # bound, but keep its declarations for the next batch.
+            # bound, but keep its declarations and its events (KEPT_TOPICS) for the next batch.
             self._dropped += 1
-            self._batch = [rec for rec in self._batch if rec[0] < 0]
+            kept = self._kept
+            self._batch = [rec for rec in self._batch if rec[0] < 0 or rec[0] in kept]
             return
         blob = marshal.dumps(self._batch)
         self._batch.clear()
@@ -544,6 +557,9 @@ class ProcessSink:
         try:
             self.flush()
             if self._proc.is_alive() and not self._dead:
+                self._drain(block=True)
+                # what a far-behind flush kept back (events), now that the pipe has room
+                self.flush()
                 self._drain(block=True)
         except SinkError:
             pass

@@ -94,6 +94,40 @@ def test_a_blocking_sink_goes_on_while_its_io_process_is_not_reading(tmp_path: P
     assert [m[2] for m in got] == list(range(n))  # their log times
 
 
+def test_a_far_behind_real_time_sink_drops_data_but_never_an_event(tmp_path: Path) -> None:
+    """A real-time sink drops a tick's batch while its I/O process is more than PIPE_BYTES
+    behind, but keeps the batch's events (every transition, an e-stop's too) for the next
+    batch it sends, and sends what it kept when it closes: the log has every event, in the
+    order they were put, and the data of the ticks that were not dropped."""
+    from rig.messages import EventMsg
+
+    log = tmp_path / "behind.mcap"
+    sink = ProcessSink(log, chunk_size=65536, metadata={}, attachments={}, block_when_full=False)
+    assert sink.pid is not None
+    os.kill(sink.pid, signal.SIGSTOP)
+    imu = ImuMsg(0.5, 7, 123, (0.1, 0.2, 0.3, 0.9), (0.0, -1.5, 2.0), (9.81, 0.0, 0.5))
+    n, events = 40_000, []
+    try:
+        for k in range(n):
+            sink.put_values(ImuMsg.TOPIC, ImuMsg, (k * 1e-3, k, *dataclasses.astuple(imu)[2:]), k)
+            if k % 1000 == 999:
+                ev = EventMsg(k * 1e-3, "ACTIVE", "ESTOP", "transition", f"e-stop {k}")
+                sink.put(EventMsg.TOPIC, ev, k)
+                events.append(ev.reason)
+            if k % 50 == 49:
+                sink.flush()
+        assert sink.dropped > 0  # it did drop (the I/O process read nothing)
+    finally:
+        os.kill(sink.pid, signal.SIGCONT)
+    sink.close()
+    from rig.logio import iter_messages
+
+    got = list(iter_messages(log, ["events", "imu"]))
+    assert [m.data["reason"] for m in got if m.topic == "events"] == events
+    kept = [m.data["seq"] for m in got if m.topic == "imu"]
+    assert 0 < len(kept) < n and kept == sorted(kept)
+
+
 def test_a_blocking_sink_whose_io_process_died_raises_rather_than_drops(tmp_path: Path) -> None:
     sink = ProcessSink(
         tmp_path / "dead.mcap", chunk_size=65536, metadata={}, attachments={}, block_when_full=True
