@@ -191,7 +191,11 @@ def _ordered(direct: bool) -> tuple[Loop, QueueImu, list[str]]:
     clock = MonotonicClock()
     imu = DirectImu(clock) if direct else QueueImu(clock)
     probes, escs = _OrderedProbes(clock, order), _OrderedEscs(clock, order)
-    loop = Loop(RigConfig(), imu, probes, escs, clock=clock, sink=None)
+    # A patient IMU watchdog: a starved machine (add loop 4 s here) let 20 ms pass between
+    # two fed samples, and the stop it commanded broke the order these tests look at.
+    cfg = RigConfig()
+    cfg = replace(cfg, supervisor=replace(cfg.supervisor, imu_timeout_s=1.0))
+    loop = Loop(cfg, imu, probes, escs, clock=clock, sink=None)
     for dev in (imu, probes, escs):
         dev._open = True
     return loop, imu, order
