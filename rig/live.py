@@ -45,8 +45,6 @@ class LiveResult:
     imu_reads_before_can: int = 0
     """IMU reads made by the CAN readers' callback before a call (an IMU frame that had
     arrived was read first; see :class:`_Receivers`)."""
-    can_deferred: int = 0
-    """CAN receives queued behind the tick of a waiting IMU sample."""
 
 
 class LiveRunner:
@@ -316,7 +314,6 @@ class LiveRunner:
             error=error,
             gos=tuple(g for g in self.loop.gos if g.ticks),
             imu_reads_before_can=receiving.imu_reads_before_can,
-            can_deferred=receiving.deferred,
         )
         if error is not None and not isinstance(error, (KeyboardInterrupt, asyncio.CancelledError)):
             raise error

@@ -137,16 +137,21 @@ async def test_can_decoding_waits_behind_a_tick_whose_imu_sample_is_in() -> None
     assert order == ["decode now", "fuse", "tick", "decode after", "fuse"]
 
 
+def _vn_frame(rate_rad_s: tuple[float, float, float]) -> bytes:
+    """A VN-100 binary frame with Quaternion, AngularRate and Accel: what a sample needs."""
+    from drivers.vectornav.protocol import encode_common
+
+    quat_rate_accel = (1 << 4) | (1 << 5) | (1 << 8)
+    fields = {"quaternion_xyzw": (0, 0, 0, 1), "angular_rate_rad_s": rate_rad_s}
+    return encode_common({**fields, "accel_m_s2": (0, 0, -9.81)}, quat_rate_accel)
+
+
 def test_the_vectornav_driver_says_when_a_sample_waits() -> None:
     import os
 
     from drivers.vectornav.driver import VectorNavImu
-    from drivers.vectornav.protocol import encode_common
 
-    # Quaternion, AngularRate and Accel: what a sample needs.
-    quat_rate_accel = (1 << 4) | (1 << 5) | (1 << 8)
-    fields = {"quaternion_xyzw": (0, 0, 0, 1), "angular_rate_rad_s": (0, 0, 0)}
-    frame = encode_common({**fields, "accel_m_s2": (0, 0, -9.81)}, quat_rate_accel)
+    frame = _vn_frame((0, 0, 0))
     imu = VectorNavImu("imu", ManualClock(0), VectorNavImu.Config(port="/dev/null"))
     r, w = os.pipe()
     try:
@@ -242,11 +247,8 @@ def test_the_vectornav_driver_reads_a_waiting_frame_on_request() -> None:
     import tty
 
     from drivers.vectornav.driver import VectorNavImu
-    from drivers.vectornav.protocol import encode_common
 
-    quat_rate_accel = (1 << 4) | (1 << 5) | (1 << 8)
-    fields = {"quaternion_xyzw": (0, 0, 0, 1), "angular_rate_rad_s": (0.1, 0, 0)}
-    frame = encode_common({**fields, "accel_m_s2": (0, 0, -9.81)}, quat_rate_accel)
+    frame = _vn_frame((0.1, 0, 0))
     imu = VectorNavImu("imu", ManualClock(0), VectorNavImu.Config(port="/dev/null"))
     got: list[Any] = []
     assert not imu.take_waiting()  # not open: no port
