@@ -47,7 +47,7 @@ from rig.live import LiveResult, LiveRunner
 from rig.preflight import preflight
 from rig.rt import apply_realtime_priority, lock_memory, quiet_collector, twin_priority
 from rig.runtime import Loop, build_devices
-from rig.supervisor import Mode
+from rig.supervisor import Mode, Supervisor
 from sim.truth import TruthSender, truth_pair
 
 REALTIME_TWIN_IMU_TIMEOUT_S = 0.02
@@ -281,11 +281,20 @@ class AutoPilot:
             and self.t_release is not None
             and (now - self.t_release >= self.duration_s or loop.supervisor.mode is not Mode.ACTIVE)
         ):
+            sup = loop.supervisor
+            ended = "duration reached" if sup.mode is Mode.ACTIVE else _left_active(sup)
             runner.handle_local("idle", b"{}")
             runner.handle_local("disarm", b"{}")
-            runner.request_stop(
-                "duration reached" if loop.supervisor.mode is Mode.DISARMED else "failsafe"
-            )
+            runner.request_stop(ended)
+
+
+def _left_active(sup: Supervisor) -> str:
+    """Why a dry run's supervisor is no longer ACTIVE: the reason of the transition into its
+    present mode ("e-stop: dashboard", "failsafe: IMU silent ...", "idle: ...")."""
+    for ev in reversed(sup.events):
+        if ev.kind == "transition" and ev.mode == sup.mode.value:
+            return ev.reason
+    return f"left ACTIVE for {sup.mode}"
 
 
 class Session:
