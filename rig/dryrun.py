@@ -232,16 +232,21 @@ def open_sink(
         if log_path is None:
             return None
         return InlineSink.open(log_path, **recorder_options(cfg, mode))
+    options = recorder_options(cfg, mode)
+    # Live runs log epoch nanoseconds; lockstep runs log simulated time from 0.
+    offset = 0 if mode in ("lockstep", "rerun") else time.time_ns() - time.monotonic_ns()
+    if offset:
+        # A live log's times less this are the host's CLOCK_MONOTONIC, on which the loop
+        # stamps samples and commands: other records of that clock line up with the log (the
+        # VN-100 twin's write times, FLOWRIG_TWIN_FRAME_TIMES; benchmarks/bench_latency.py).
+        options["metadata"]["flowrig"]["log_time_minus_monotonic_ns"] = str(offset)
     return ProcessSink(
         log_path,
-        **recorder_options(cfg, mode),
+        **options,
         block_when_full=block,
         bus=cfg.bus if bus else None,
         rig_id=cfg.rig.id,
-        # Live runs log epoch nanoseconds; lockstep runs log simulated time from 0.
-        log_time_offset_ns=0
-        if mode in ("lockstep", "rerun")
-        else time.time_ns() - time.monotonic_ns(),
+        log_time_offset_ns=offset,
     )
 
 

@@ -14,7 +14,7 @@ from rtconfig import patient_rig_toml, realtime_command, realtime_dry_run
 
 from rig.calibration import load_calibration
 from rig.config import load_config
-from rig.logio import iter_messages
+from rig.logio import iter_messages, read_metadata
 from rig.rt import twin_priority
 
 REPO = Path(__file__).resolve().parent.parent
@@ -108,6 +108,10 @@ def test_realtime_dry_run_over_pty_and_slcan(tmp_path: Path) -> None:
     import time
 
     assert abs(imu[0].log_time_ns - time.time_ns()) < 600e9  # live logs carry epoch time
+    # ... and say how far that is from the loop's monotonic stamps (to line up other records)
+    offset = int(read_metadata(log)["flowrig"]["log_time_minus_monotonic_ns"])
+    assert abs(offset - (time.time_ns() - time.monotonic_ns())) < 1e9
+    assert 0 < time.monotonic_ns() - (imu[0].log_time_ns - offset) < 600e9
     # The controller's commands reached the twin's ESCs over SLCAN: the stand recovered from
     # R(0) = 30 deg (the paper's initial error) while ACTIVE.
     assert states and states[0]["error_angle_deg"] > 25.0
