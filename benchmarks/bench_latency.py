@@ -6,7 +6,10 @@ holds the time from the IMU frame being complete to the ESC command being handed
 bus; this prints p50/p99/max and the missed IMU samples, idle and with one CPU-bound process
 beside it, each with ordinary scheduling and with ``loop.realtime_priority = 50`` (SCHED_FIFO
 for the rig and the twin; skipped with a note where the system refuses it), side by side.
-FLOWRIG_BENCH_LATENCY_S sets the length of each run (default 60 s; the target is stated over
+Each run also gives the latency from the VN-100 twin's write of the frame to the pty: the
+loop stamps a frame when its read returns, and cannot see how long the frame waited in the
+port before that; the twin notes its writes (FLOWRIG_TWIN_FRAME_TIMES) on the same monotonic
+clock. FLOWRIG_BENCH_LATENCY_S sets the length of each run (default 60 s; the target is stated over
 600 s); FLOWRIG_BENCH_LATENCY_PRIORITIES the priorities to run (default "0,50").
 
 Beside each run a witness per CPU (:mod:`benchmarks.stall_witness`, SCHED_FIFO 99) notes the
@@ -25,9 +28,11 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 from benchmarks.stall_witness import Stall, Witnesses
-from rig.logio import iter_messages
+from rig.logio import iter_messages, read_metadata
+from rig.session import FRAME_TIMES_ENV
 
 # An IMU gap this long (between the reads that delivered frames) is reported with whether a
 # machine stall (benchmarks.stall_witness) covers it.
@@ -52,6 +57,8 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
     witnesses = Witnesses()
     if os.environ.get("FLOWRIG_BENCH_WITNESS", "1") != "0":
         witnesses.start()
+    frame_times = tmp / "imu_frame_times.npy"
+    env = {**os.environ, FRAME_TIMES_ENV: str(frame_times)}
     hog = None
     if busy:
         hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
@@ -74,6 +81,7 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
             capture_output=True,
             text=True,
             timeout=duration_s + 120,
+            env=env,
         )
     finally:
         if hog is not None:
@@ -115,6 +123,38 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
         f"\n    {_stall_line(stalls, gaps, witnesses, ctl[0].log_time_ns * 1e-9)}"
         f"\n    {_window_line([m.log_time_ns * 1e-9 for m in ctl], lat, witnesses)}"
         f"\n    {_before_can_line(p.stdout, len(imu))}"
+        f"\n    {_written_line(log, ctl, frame_times, target)}"
+    )
+
+
+def _written_line(log: Path, ctl: list[Any], frame_times: Path, target: float) -> str:
+    """The latency from the VN-100 twin's write of each frame to the pty (when the frame was
+    wholly on the host's side of the line) to the tick's ESC command: the figure above plus
+    the time the frame waited in the port before the loop read it, which the loop cannot see.
+    The twin's write times (FLOWRIG_TWIN_FRAME_TIMES) and the loop's stamps are both
+    CLOCK_MONOTONIC; the log's metadata gives its times' offset from that clock."""
+    import numpy as np
+
+    if not frame_times.exists():
+        return "written to the pty -> ESC command: n/a (the twin saved no write times)"
+    try:
+        offset = int(read_metadata(log)["flowrig"]["log_time_minus_monotonic_ns"])
+    except (KeyError, ValueError):
+        return "written to the pty -> ESC command: n/a (no clock offset in the log)"
+    written = dict(np.load(frame_times).tolist())  # TimeStartup ns -> monotonic ns
+    device = {m.log_time_ns: m.data["device_time_ns"] for m in iter_messages(log, ["imu"])}
+    lat = []
+    for m in ctl:  # a tick's control and imu messages share its sample's time
+        w = written.get(device.get(m.log_time_ns, -1))
+        if w is not None:
+            lat.append((m.log_time_ns - offset - w) * 1e-3 + m.data["latency_us"])
+    if not lat:
+        return "written to the pty -> ESC command: n/a (no tick matched a written frame)"
+    p99 = _pct(lat, 0.99)
+    return (
+        f"written to the pty -> ESC command ({len(lat)} of {len(ctl)} ticks):"
+        f" p50 {_pct(lat, 0.5):.0f} us  p99 {p99:.0f} us  max {max(lat):.0f} us"
+        f"  (ratio to the p99 target {p99 / target:.2f})"
     )
 
 

@@ -56,7 +56,9 @@ import select
 import shutil
 import tempfile
 import threading
+import time
 import uuid
+from array import array
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from types import TracebackType
@@ -359,6 +361,10 @@ class WireTwins:
         self._scheduled_reconnect_ns: int | None = None
         self._imu_disconnect_done = False
         self.vn_ticks_skipped = 0
+        self.imu_write_times: array[int] | None = None
+        """With an ``array("q")`` here, each VN-100 frame wholly written to the pty appends
+        its TimeStartup (ns) and the CLOCK_MONOTONIC time the write returned (ns): when the
+        frame was fully received on the host's side of the line (benchmarks)."""
         self._responder: threading.Thread | None = None
         self._responder_stop = threading.Event()
         self._wake_r, self._wake_w = -1, -1
@@ -630,7 +636,12 @@ class WireTwins:
                 if self._vn_sample is None or emu.due(emu.base_tick):
                     self._vn_sample = self._vn_reading()
                 if vn is not None:
+                    times = self.imu_write_times
+                    sent = emu.stats.frames_sent
                     vn.emit(self._vn_sample)
+                    if times is not None and emu.stats.frames_sent != sent and not vn.link.pending:
+                        times.append(self._vn_sample.time_startup_ns)
+                        times.append(time.monotonic_ns())
                 else:
                     emu.tick(self._vn_sample)  # unplugged: time passes, output is lost
                 self._vn_ticks += 1

@@ -14,12 +14,14 @@ import asyncio
 import contextlib
 import json
 import math
+import os
 import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
+from array import array
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
@@ -97,6 +99,11 @@ def _serve_twin_commands(
     stop.set()
 
 
+# `rig twin` saves here (a .npy of int64 rows: TimeStartup ns, CLOCK_MONOTONIC ns) when each
+# VN-100 frame was wholly written to the pty: where the host's latency begins (benchmarks).
+FRAME_TIMES_ENV = "FLOWRIG_TWIN_FRAME_TIMES"
+
+
 def twin_main(config: str | None, truth_fd: int | None = None) -> int:
     """`rig twin`: the simulated stand in real time behind a pty (VN-100) and SLCAN (CAN).
 
@@ -125,6 +132,9 @@ def twin_main(config: str | None, truth_fd: int | None = None) -> int:
     truth_out = TruthSender.from_fd(truth_fd) if truth_fd is not None else None
     world = _ReleasableStand(build_stand(cfg, g_world, wind), truth_out)
     twins = build_twins(cfg, world, MonotonicClock(), g_dev, slcan=True)
+    frame_times = os.environ.get(FRAME_TIMES_ENV)
+    if frame_times:
+        twins.imu_write_times = array("q")
     if cfg.loop.realtime_priority and cfg.loop.lock_memory:
         print(f"rig twin: {lock_memory('the twin')}", file=sys.stderr, flush=True)
     stop = threading.Event()
@@ -148,6 +158,8 @@ def twin_main(config: str | None, truth_fd: int | None = None) -> int:
         twins.close()
         if truth_out is not None:
             truth_out.close()
+        if frame_times and twins.imu_write_times is not None:
+            np.save(frame_times, np.frombuffer(twins.imu_write_times, np.int64).reshape(-1, 2))
     return 0
 
 

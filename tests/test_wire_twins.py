@@ -812,6 +812,48 @@ async def test_realtime_twins_stream_on_the_wall_clock() -> None:
         twins.close()
 
 
+async def test_realtime_twins_note_when_each_imu_frame_was_written() -> None:
+    # With imu_write_times, the VN-100 twin notes each frame's TimeStartup and the monotonic
+    # time its write to the pty returned: the host reads each frame after that time.
+    from array import array
+
+    from drivers.base import MonotonicClock
+
+    clock = MonotonicClock()
+    twins = WireTwins(
+        imu_options=VectorNavImu.Config(),
+        world=_ideal_stand(),
+        clock=clock,
+        rng=np.random.default_rng(3),
+    )
+    twins.imu_write_times = array("q")
+    imu = VectorNavImu("imu", clock, twins.imu_options)
+    try:
+        await imu.open()
+        twins.start_realtime()
+        samples = [await imu.read() for _ in range(80)]
+        read_ns = time.monotonic_ns()
+        twins.stop()
+    finally:
+        await imu.close()
+        twins.close()
+    written = np.frombuffer(twins.imu_write_times, np.int64).reshape(-1, 2)
+    assert len(written) >= 80
+    assert np.all(np.diff(written[:, 0]) == DT_NS)  # one row per frame, none missing
+    assert np.all(np.diff(written[:, 1]) >= 0)
+    at = dict(written.tolist())
+    # The driver stamps the last frame of a read when the read returned, and the frames
+    # before it in that read back by their TimeStartup difference (ImuFrameDecoder): a read's
+    # frames share t_ns - TimeStartup, and its last frame's TimeStartup gives the read time.
+    last: dict[int, int] = {}
+    for s in samples:
+        key = s.t_ns - s.device_time_ns
+        last[key] = max(last.get(key, s.device_time_ns), s.device_time_ns)
+    for s in samples:
+        key = s.t_ns - s.device_time_ns
+        assert at[s.device_time_ns] <= key + last[key] <= read_ns  # written, then read
+
+
 class _SlowRecordingStand:
     """A stand whose plant step takes most of a period, noting the stand time of each IMU read."""
 
