@@ -4,7 +4,8 @@ Measured side by side in one run, all at a 1 kHz step:
 
 * one stand, closed loop as the lockstep dry run wires it with ideal sensors: ``control_step``
   (Eq. 14 + allocation), the ESC twin ``Stand.command_thrust`` and ``Stand.advance`` (motor lag,
-  BEMT rotors with flapping in edgewise wind, RKMK4 plant); also each part alone;
+  BEMT rotors with flapping in edgewise wind, RKMK4 plant); also each part alone, and the wind
+  field (steady + gust train + Dryden) per query;
 * rotorpy (PyPI), timed in a subprocess of its own virtual environment
   ``benchmarks/.venv-rotorpy`` (created on first use with ``python -m venv`` and
   ``pip install rotorpy``): ``Multirotor.step(state, control, t_step)`` with a constant
@@ -27,6 +28,7 @@ Set ``FLOWRIG_BENCH_ROTORPY=0`` to skip rotorpy (no venv is created then).
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -45,7 +47,7 @@ from rig.runtime import control_model
 from sim.batch import BatchStand
 from sim.params import StandParams
 from sim.stand import InitialCondition, Stand
-from sim.wind import SteadyWind, WindConfig, build_wind
+from sim.wind import DrydenConfig, GustConfig, SteadyWind, WindConfig, build_wind
 
 DT_S = 1e-3
 ROTORPY_VENV = Path(__file__).resolve().parent / ".venv-rotorpy"
@@ -128,6 +130,20 @@ def _best_per_call(fn: Callable[[], object], n: int, repeats: int = 5) -> float:
 
 def _line(name: str, per_call_s: float, unit: str = "steps/s") -> str:
     return f"  {name:<58} {per_call_s * 1e6:9.2f} us  {1.0 / per_call_s:12,.0f} {unit}"
+
+
+def _wind_line() -> str:
+    """``WindField.velocity_W`` of steady wind + a gust train + Dryden turbulence, called at
+    successive 1 ms times (as a run queries it), per call."""
+    cfg = WindConfig(
+        steady=SteadyWind((1.0, 0.0, 0.0)),
+        dryden=DrydenConfig(enabled=True),
+        gust=(GustConfig(5.0, 1.0, 0.5, 3, 0.2),),
+    )
+    f = build_wind(cfg, np.random.default_rng(0), 20.0, 1e-3).velocity_W
+    ts = itertools.cycle([k * 1e-3 for k in range(20_000)])  # the 20 s the field holds
+    per = _best_per_call(lambda: f(next(ts)), 20_000)
+    return _line("wind: velocity_W, steady + gust train + Dryden", per, "calls/s")
 
 
 # --- one stand --------------------------------------------------------------------------------
@@ -358,6 +374,7 @@ def run() -> list[str]:
     ]
     for name, fn in parts.items():
         lines.append(_line(name, _best_per_call(fn, 2000)))
+    lines.append(_wind_line())
     ours = _best_per_call(full, 3000)
     advance = _best_per_call(lambda: stand.advance(DT_S), 3000)
     lines.append(_line("full step: control_step + command_thrust + advance", ours))

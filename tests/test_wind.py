@@ -1,8 +1,6 @@
 from __future__ import annotations
 
-import dataclasses
 import math
-import time
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -528,21 +526,3 @@ def test_zero_intensity_component_is_zero() -> None:
     w = _field(WindConfig(dryden=cfg), seed=1)
     v = w.velocity_W_array(np.arange(0.0, 10.0, 0.01))
     assert np.all(v[:, 1] == 0.0) and np.all(v[:, 2] == 0.0) and v[:, 0].std() > 0.1
-
-
-# --- speed (reported, not asserted) ------------------------------------------------------------
-
-
-def test_report_velocity_w_speed(capsys: pytest.CaptureFixture[str]) -> None:
-    cfg = dataclasses.replace(TURB, steady=SteadyWind((1.0, 0.0, 0.0)))
-    w = _field(cfg, duration_s=20.0)
-    ts = [k * 1e-3 for k in range(20_000)]
-    f = w.velocity_W
-    best = math.inf
-    for _ in range(3):
-        t0 = time.perf_counter()
-        for t in ts:
-            f(t)
-        best = min(best, (time.perf_counter() - t0) / len(ts))
-    with capsys.disabled():
-        print(f"\nvelocity_W (steady + gust train + Dryden): {best * 1e6:.2f} µs per call")
