@@ -234,8 +234,9 @@ def open_sink(
         return InlineSink.open(log_path, **recorder_options(cfg, mode))
     options = recorder_options(cfg, mode)
     # Live runs log epoch nanoseconds; lockstep runs log simulated time from 0.
-    offset = 0 if mode in ("lockstep", "rerun") else time.time_ns() - time.monotonic_ns()
-    if offset:
+    live = mode not in ("lockstep", "rerun")
+    offset = time.time_ns() - time.monotonic_ns() if live else 0
+    if live:
         # A live log's times less this are the host's CLOCK_MONOTONIC, on which the loop
         # stamps samples and commands: other records of that clock line up with the log (the
         # VN-100 twin's write times, FLOWRIG_TWIN_FRAME_TIMES; benchmarks/bench_latency.py).
