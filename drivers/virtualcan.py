@@ -11,6 +11,10 @@ flags.
 
 ``rig sim`` on the wire twins, 10 s without a log, 4 pairs against VirtualBus: 3.47-3.57 s ->
 3.10-3.36 s.
+
+The readers drain the bus by polling (``recv(timeout=0)`` until None), about 4.75 empty polls
+per lockstep tick; VirtualBus answers an empty poll through the queue's timed wait and an
+``Empty`` exception (6.84 us here), FastVirtualBus by looking at the queue first (1.74 us).
 """
 
 from __future__ import annotations
@@ -53,6 +57,20 @@ class FastVirtualBus(VirtualBus):
                 all_sent = False
         if not all_sent:
             raise can.CanOperationError("Could not send message to one or more recipients")
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if timeout != 0:
+            return super()._recv_internal(timeout)
+        # A poll (the readers drain the bus with timeout 0 until it is empty): the frame that
+        # is there, or None, without the queue's timed wait and its Empty exception.
+        self._check_if_open()
+        q = self.queue
+        if not q.queue:
+            return None, False
+        try:
+            return q.get_nowait(), False
+        except queue.Empty:  # taken meanwhile by another thread
+            return None, False
 
 
 __all__ = ["FastVirtualBus"]

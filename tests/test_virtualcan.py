@@ -154,3 +154,33 @@ def test_polls_of_an_empty_and_a_closed_bus_as_on_the_virtual_bus(channel: str) 
         rx.shutdown()
         with pytest.raises(can.CanOperationError):
             rx.recv(0)
+
+
+def test_polls_take_every_frame_another_thread_sends_in_order(channel: str) -> None:
+    # The poll looks at the queue without its lock first: a frame put meanwhile is taken by
+    # the next poll, none is lost or reordered.
+    import threading
+    import time
+
+    rx, tx = FastVirtualBus(channel=channel), FastVirtualBus(channel=channel)
+    n = 5000
+
+    def send() -> None:
+        for i in range(n):
+            tx.send(can.Message(arbitration_id=i & 0x7FF, data=i.to_bytes(4, "little")))
+
+    t = threading.Thread(target=send)
+    got: list[int] = []
+    try:
+        t.start()
+        deadline = time.monotonic() + 60.0
+        while len(got) < n:
+            assert time.monotonic() < deadline, f"{len(got)} of {n} frames taken"
+            m = rx.recv(0)
+            if m is not None:
+                got.append(int.from_bytes(m.data, "little"))
+        t.join()
+        assert got == list(range(n)) and rx.recv(0) is None
+    finally:
+        rx.shutdown()
+        tx.shutdown()
