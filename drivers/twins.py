@@ -56,7 +56,6 @@ import select
 import shutil
 import tempfile
 import threading
-import time
 import uuid
 from array import array
 from collections.abc import Sequence
@@ -363,8 +362,9 @@ class WireTwins:
         self.vn_ticks_skipped = 0
         self.imu_write_times: array[int] | None = None
         """With an ``array("q")`` here, each VN-100 frame wholly written to the pty appends
-        its TimeStartup (ns) and the CLOCK_MONOTONIC time the write returned (ns): when the
-        frame was fully received on the host's side of the line (benchmarks)."""
+        its TimeStartup (ns) and the CLOCK_MONOTONIC time just before the write that completed
+        it (ns): at the latest, when the frame was fully received on the host's side of the
+        line (benchmarks; a latency from it can only be overstated, by the write itself)."""
         self._responder: threading.Thread | None = None
         self._responder_stop = threading.Event()
         self._wake_r, self._wake_w = -1, -1
@@ -641,7 +641,7 @@ class WireTwins:
                     vn.emit(self._vn_sample)
                     if times is not None and emu.stats.frames_sent != sent and not vn.link.pending:
                         times.append(self._vn_sample.time_startup_ns)
-                        times.append(time.monotonic_ns())
+                        times.append(vn.link.last_write_ns)  # the write that completed it
                 else:
                     emu.tick(self._vn_sample)  # unplugged: time passes, output is lost
                 self._vn_ticks += 1

@@ -100,7 +100,7 @@ def _serve_twin_commands(
 
 
 # `rig twin` saves here (a .npy of int64 rows: TimeStartup ns, CLOCK_MONOTONIC ns) when each
-# VN-100 frame was wholly written to the pty: where the host's latency begins (benchmarks).
+# VN-100 frame's last write to the pty began: where the host's latency begins (benchmarks).
 FRAME_TIMES_ENV = "FLOWRIG_TWIN_FRAME_TIMES"
 
 

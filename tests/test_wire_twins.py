@@ -814,7 +814,9 @@ async def test_realtime_twins_stream_on_the_wall_clock() -> None:
 
 async def test_realtime_twins_note_when_each_imu_frame_was_written() -> None:
     # With imu_write_times, the VN-100 twin notes each frame's TimeStartup and the monotonic
-    # time its write to the pty returned: the host reads each frame after that time.
+    # time just before the write that completed it: every frame reaches the host after that
+    # time. (A time taken after the write was, here, at times later than the host's read:
+    # the twin's thread waited for the GIL the reading test held.)
     from array import array
 
     from drivers.base import MonotonicClock
@@ -828,11 +830,13 @@ async def test_realtime_twins_note_when_each_imu_frame_was_written() -> None:
     )
     twins.imu_write_times = array("q")
     imu = VectorNavImu("imu", clock, twins.imu_options)
+    got: list[tuple[int, int]] = []  # (TimeStartup, when the driver had handed the sample over)
     try:
         await imu.open()
         twins.start_realtime()
-        samples = [await imu.read() for _ in range(80)]
-        read_ns = time.monotonic_ns()
+        for _ in range(80):
+            s = await imu.read()
+            got.append((s.device_time_ns, time.monotonic_ns()))
         twins.stop()
     finally:
         await imu.close()
@@ -842,16 +846,9 @@ async def test_realtime_twins_note_when_each_imu_frame_was_written() -> None:
     assert np.all(np.diff(written[:, 0]) == DT_NS)  # one row per frame, none missing
     assert np.all(np.diff(written[:, 1]) >= 0)
     at = dict(written.tolist())
-    # The driver stamps the last frame of a read when the read returned, and the frames
-    # before it in that read back by their TimeStartup difference (ImuFrameDecoder): a read's
-    # frames share t_ns - TimeStartup, and its last frame's TimeStartup gives the read time.
-    last: dict[int, int] = {}
-    for s in samples:
-        key = s.t_ns - s.device_time_ns
-        last[key] = max(last.get(key, s.device_time_ns), s.device_time_ns)
-    for s in samples:
-        key = s.t_ns - s.device_time_ns
-        assert at[s.device_time_ns] <= key + last[key] <= read_ns  # written, then read
+    # (The sample's own stamp can be earlier than the write: the driver stamps the earlier
+    # frames of one read back by their TimeStartup difference, ImuFrameDecoder.)
+    assert all(at[dev] <= handed for dev, handed in got)
 
 
 class _SlowRecordingStand:

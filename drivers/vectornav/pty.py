@@ -48,6 +48,10 @@ class PtyLink:
         self._max_backlog = max_backlog
         self.bytes_written = 0
         self.bytes_dropped = 0
+        self.last_write_ns = 0
+        """CLOCK_MONOTONIC just before the last write to the pty (ns): no later than the bytes
+        it wrote reached the other side (a time taken after the write could be late by the
+        wait for the GIL; benchmarks use this one)."""
 
     @property
     def device_path(self) -> str:
@@ -86,6 +90,7 @@ class PtyLink:
         if self._master is None or not self._backlog:
             return 0
         try:
+            self.last_write_ns = time.monotonic_ns()
             n = os.write(self._master, self._backlog)
         except (BlockingIOError, InterruptedError):
             return 0
