@@ -5,6 +5,9 @@
 * DroneCAN: the CAN frames of one RawAirData (3 frames) / esc.Status (3 frames) transfer ->
   ProbeSample / EscTelemetry, through the drivers' reassembly and decoding.
 * RawCommand: a thrust tuple (N) -> thrust curve -> the can.Message list of one broadcast.
+* A poll of an empty in-process CAN bus (``recv(timeout=0)``, as the lockstep readers and the
+  SLCAN bridge drain it), python-can's VirtualBus and drivers.virtualcan.FastVirtualBus side
+  by side, with their ratio.
 
 No I/O is timed: the bytes and frames are prepared in memory. Run
 ``python -m benchmarks.bench_drivers``.
@@ -12,6 +15,7 @@ No I/O is timed: the bytes and frames are prepared in memory. Run
 
 from __future__ import annotations
 
+import functools
 from itertools import cycle
 
 from benchmarks.common import time_call
@@ -106,8 +110,31 @@ def bench_can() -> list[str]:
     ]
 
 
+def bench_virtual_poll() -> list[str]:
+    import uuid
+
+    from can.interfaces.virtual import VirtualBus
+
+    from drivers.virtualcan import FastVirtualBus
+
+    lines = []
+    medians = []
+    for cls in (VirtualBus, FastVirtualBus):
+        bus = cls(channel=f"bench-poll-{uuid.uuid4().hex}")
+        try:
+            poll = functools.partial(bus.recv, 0.0)
+            t = time_call(f"{cls.__name__}.recv(timeout=0), empty", poll, n=20000)
+        finally:
+            bus.shutdown()
+        lines.append(t.line())
+        medians.append(t.median_us)
+    ratio = medians[0] / medians[1]
+    lines.append(f"  empty poll, VirtualBus / FastVirtualBus (median): {ratio:.1f}x")
+    return lines
+
+
 def run() -> list[str]:
-    return [*bench_vn(), *bench_can()]
+    return [*bench_vn(), *bench_can(), *bench_virtual_poll()]
 
 
 if __name__ == "__main__":
