@@ -94,7 +94,8 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
         return f"latency {label}: did not run ({p.stderr.strip()[-300:]})"
     ctl = [m for m in iter_messages(log, ["control"]) if m.data["t_s"] >= 0.0]
     lat = [m.data["latency_us"] for m in ctl]
-    imu = [m.data for m in iter_messages(log, ["imu"])]
+    imu_msgs = list(iter_messages(log, ["imu"]))
+    imu = [m.data for m in imu_msgs]
     seqs = [d["seq"] for d in imu]
     # decoded but not ticked on (seq gaps), and not decoded at all (the device clock jumps)
     skipped = sum(b - a - 1 for a, b in itertools.pairwise(seqs) if b > a + 1)
@@ -123,11 +124,13 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
         f"\n    {_stall_line(stalls, gaps, witnesses, ctl[0].log_time_ns * 1e-9)}"
         f"\n    {_window_line([m.log_time_ns * 1e-9 for m in ctl], lat, witnesses)}"
         f"\n    {_before_can_line(p.stdout, len(imu))}"
-        f"\n    {_written_line(log, ctl, frame_times, target)}"
+        f"\n    {_written_line(log, ctl, imu_msgs, frame_times, target)}"
     )
 
 
-def _written_line(log: Path, ctl: list[Any], frame_times: Path, target: float) -> str:
+def _written_line(
+    log: Path, ctl: list[Any], imu: list[Any], frame_times: Path, target: float
+) -> str:
     """The latency from the VN-100 twin's write of each frame to the pty (when the frame was
     wholly on the host's side of the line) to the tick's ESC command: the figure above plus
     the time the frame waited in the port before the loop read it, which the loop cannot see.
@@ -142,7 +145,7 @@ def _written_line(log: Path, ctl: list[Any], frame_times: Path, target: float) -
     except (KeyError, ValueError):
         return "written to the pty -> ESC command: n/a (no clock offset in the log)"
     written = dict(np.load(frame_times).tolist())  # TimeStartup ns -> monotonic ns
-    device = {m.log_time_ns: m.data["device_time_ns"] for m in iter_messages(log, ["imu"])}
+    device = {m.log_time_ns: m.data["device_time_ns"] for m in imu}
     lat = []
     for m in ctl:  # a tick's control and imu messages share its sample's time
         w = written.get(device.get(m.log_time_ns, -1))
