@@ -78,6 +78,16 @@ class LoopConfig:
             "realtime_priority = 0",
         },
     )
+    keep_cpus_awake: bool = field(
+        default=True,
+        metadata={
+            "unit": "-",
+            "doc": "with realtime_priority > 0, ask the kernel to keep idle CPUs out of sleep "
+            "states while the loop runs (a CPU latency request of 0 us on /dev/cpu_dma_latency), "
+            "so a frame's arrival does not wait for a CPU to wake; needs root; ignored when "
+            "realtime_priority = 0",
+        },
+    )
 
 
 @dataclass(frozen=True, slots=True)

@@ -26,6 +26,7 @@ import contextlib
 import ctypes
 import gc
 import os
+import struct
 from collections.abc import Iterator
 
 from drivers.errors import RigError
@@ -136,6 +137,37 @@ def current_policy() -> tuple[str, int]:
     return names.get(policy, str(policy)), os.sched_getparam(0).sched_priority
 
 
+# The kernel's CPU latency request (PM QoS): while a process holds this device open with a
+# value written to it, no idle CPU enters a sleep state that takes longer than that to leave.
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+
+
+@contextlib.contextmanager
+def cpus_awake(what: str, device: str = CPU_LATENCY_DEVICE) -> Iterator[str]:
+    """Keep every idle CPU ready to run at once while inside (``loop.keep_cpus_awake``): a
+    CPU latency request of 0 us to the kernel (PM QoS), held for as long as the device stays
+    open. Yields what was requested ("idle CPUs kept awake (PM QoS 0 us)").
+
+    A frame's way to the loop wakes CPUs twice: the serial driver's (or the pty's) kernel work
+    that moves the bytes to the port, then the loop. A sleeping CPU takes a while to wake: on
+    this project's virtual machine each wake of an idle CPU cost about 25 us (a kernel trace),
+    on a laptop's deep C-states it can be 100 us or more. Idle CPUs then poll instead of
+    sleeping, which costs power, not the loop's time. :class:`SchedulingError` (naming
+    ``loop.keep_cpus_awake``) when the device cannot be opened."""
+    try:
+        fd = os.open(device, os.O_WRONLY)
+    except OSError as err:
+        raise SchedulingError(
+            f"loop.keep_cpus_awake: {what} could not open {device} ({err.strerror})",
+            hint="run as root (the device is root's), or set loop.keep_cpus_awake = false",
+        ) from err
+    try:
+        os.write(fd, struct.pack("=i", 0))  # a native s32, in microseconds
+        yield "idle CPUs kept awake (PM QoS 0 us)"
+    finally:
+        os.close(fd)  # the request ends with the last descriptor
+
+
 @contextlib.contextmanager
 def quiet_collector() -> Iterator[None]:
     """Keep the garbage collector's pauses out of a process that keeps time, while inside.
@@ -161,6 +193,7 @@ def quiet_collector() -> Iterator[None]:
 __all__ = [
     "SchedulingError",
     "apply_realtime_priority",
+    "cpus_awake",
     "current_policy",
     "lock_memory",
     "ordinary_scheduling",

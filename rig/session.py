@@ -47,7 +47,13 @@ from rig.faults import FaultInjector
 from rig.iosink import SinkError
 from rig.live import LiveResult, LiveRunner
 from rig.preflight import preflight
-from rig.rt import apply_realtime_priority, lock_memory, quiet_collector, twin_priority
+from rig.rt import (
+    apply_realtime_priority,
+    cpus_awake,
+    lock_memory,
+    quiet_collector,
+    twin_priority,
+)
 from rig.runtime import Loop, build_devices
 from rig.supervisor import Mode, Supervisor
 from sim.truth import TruthSender, truth_pair
@@ -402,7 +408,11 @@ class Session:
         """Run to the end; :class:`~rig.iosink.SinkError` if the recorder failed (the run
         then ended early, in FAILSAFE, and the message says when the log stopped)."""
         try:
-            with quiet_collector():  # before the IMU opens: it streams from then on
+            with quiet_collector(), contextlib.ExitStack() as held:
+                # Both before the IMU opens: it streams from then on.
+                if self.cfg.loop.realtime_priority and self.cfg.loop.keep_cpus_awake:
+                    said = held.enter_context(cpus_awake("the control loop"))
+                    self.supervisor.note(self.loop.t_s(self.clock.now_ns()), "scheduling", said)
                 async with self.imu, self.probes, self.escs:
                     return await runner.run(max_duration_s=max_duration_s)
         finally:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import subprocess
 import sys
 from dataclasses import replace
@@ -15,7 +16,14 @@ import pytest
 from drivers.errors import ConfigError
 from drivers.registry import DeviceContext
 from rig.config import RigConfig, from_dict
-from rig.rt import SchedulingError, apply_realtime_priority, current_policy, twin_priority
+from rig.rt import (
+    CPU_LATENCY_DEVICE,
+    SchedulingError,
+    apply_realtime_priority,
+    cpus_awake,
+    current_policy,
+    twin_priority,
+)
 
 CHILD = r"""
 import json, os, sys
@@ -182,3 +190,45 @@ def test_a_session_whose_memory_lock_is_refused_ends_its_recorder(
     assert multiprocessing.active_children() == []
     with log.open("rb") as f:  # a finished file: the recorder wrote its summary
         assert make_reader(f).get_summary() is not None
+
+
+def _open_fds() -> set[str]:
+    return set(os.listdir("/proc/self/fd"))
+
+
+def test_cpus_awake_holds_a_zero_latency_request_while_inside(tmp_path: Path) -> None:
+    # A stand-in for /dev/cpu_dma_latency: the request is a native s32 of microseconds, and
+    # it lasts as long as the descriptor is open.
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    before = _open_fds()
+    with cpus_awake("the test", str(dev)) as said:
+        assert said == "idle CPUs kept awake (PM QoS 0 us)"
+        assert dev.read_bytes() == struct.pack("=i", 0)
+        assert len(_open_fds() - before) == 1
+    assert _open_fds() == before  # closed: the request has ended
+
+
+def test_cpus_awake_refused_names_the_key_and_the_device(tmp_path: Path) -> None:
+    missing = tmp_path / "no-such-device"
+    with pytest.raises(SchedulingError) as e, cpus_awake("the test", str(missing)):
+        pytest.fail("entered without the request")
+    assert str(e.value).startswith(f"loop.keep_cpus_awake: the test could not open {missing}")
+    assert "loop.keep_cpus_awake = false" in str(e.value.hint)
+
+
+@pytest.mark.skipif(
+    not os.access(CPU_LATENCY_DEVICE, os.W_OK), reason="needs write access to the PM QoS device"
+)
+def test_cpus_awake_is_the_kernels_request_while_held() -> None:
+    # Reading the device gives the request in force: ours (0) while inside, if nothing else
+    # on the machine asks for 0 too.
+    def current() -> int:
+        with open(CPU_LATENCY_DEVICE, "rb") as f:
+            return int(struct.unpack("=i", f.read(4))[0])
+
+    if current() == 0:
+        pytest.skip("another process already holds a 0 us request")
+    with cpus_awake("the test"):
+        assert current() == 0
+    assert current() != 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import signal
 import subprocess
@@ -15,7 +16,7 @@ from rtconfig import patient_rig_toml, realtime_command, realtime_dry_run
 from rig.calibration import load_calibration
 from rig.config import load_config
 from rig.logio import iter_messages, read_metadata
-from rig.rt import twin_priority
+from rig.rt import CPU_LATENCY_DEVICE, twin_priority
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -102,6 +103,9 @@ def test_realtime_dry_run_over_pty_and_slcan(tmp_path: Path) -> None:
             rf"the control loop: SCHED_FIFO priority {prio}; \d+ MB locked in memory",
             first["reason"],
         ), first
+        if os.access(CPU_LATENCY_DEVICE, os.W_OK):  # loop.keep_cpus_awake, on by default
+            said = [e["reason"] for e in events if e["kind"] == "scheduling"]
+            assert "idle CPUs kept awake (PM QoS 0 us)" in said, said
     states = [m.data for m in iter_messages(log, ["state"]) if m.data["mode"] == "ACTIVE"]
     imu = list(iter_messages(log, ["imu"]))
     assert len(imu) > 800  # frames from the VN-100 twin over the pty, at about 800 Hz
