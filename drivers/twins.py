@@ -56,6 +56,7 @@ import select
 import shutil
 import tempfile
 import threading
+import time
 import uuid
 from array import array
 from collections.abc import Sequence
@@ -98,6 +99,15 @@ __all__ = [
 
 #: Base ticks the VN-100 twin emits at most per step after the clock jumped (older are lost).
 MAX_CATCH_UP_TICKS: Final = 80
+# How long the real-time thread sleeps after writing a VN-100 frame before it goes on with
+# the step (the CAN nodes, the plant). The pty hands the frame to the host in kernel work that
+# is queued on the writer's CPU, under ordinary scheduling: behind a SCHED_FIFO twin that
+# keeps computing it waited there until the pass ended (a kernel trace: the frame's work
+# waited a median 144 us when it stayed on the twin's CPU). A device does not take the host's
+# CPU after it sends. Measured with `rig sim --realtime`, both processes at SCHED_FIFO and idle
+# CPUs kept awake (loop.keep_cpus_awake), 40 s runs: the p99 from the write to the ESC command
+# 489 us without, 323 and 299 us with.
+FRAME_YIELD_S: Final = 40e-6
 #: SocketCAN error classes (linux/can/error.h) used for the injected error frames.
 CAN_ERR_ACK: Final = 0x20
 CAN_ERR_BUSOFF: Final = 0x40
@@ -360,6 +370,9 @@ class WireTwins:
         self._scheduled_reconnect_ns: int | None = None
         self._imu_disconnect_done = False
         self.vn_ticks_skipped = 0
+        self.frame_yield_s = FRAME_YIELD_S
+        """The real-time thread's sleep after each VN-100 frame it writes (0: none)."""
+        self._sleep = time.sleep
         self.imu_write_times: array[int] | None = None
         """With an ``array("q")`` here, each VN-100 frame wholly written to the pty appends
         its TimeStartup (ns) and the CLOCK_MONOTONIC time just before the write that completed
@@ -767,9 +780,11 @@ class WireTwins:
 
     # --- stepping --------------------------------------------------------------------------
 
-    def step(self, at_ns: int | None = None) -> None:
+    def step(self, at_ns: int | None = None, *, yield_after_frame_s: float = 0.0) -> None:
         """One plant step of every twin at ``at_ns`` (default ``clock.now_ns()``; the realtime
-        thread passes the step's due time); see the module docstring."""
+        thread passes the step's due time); see the module docstring. With
+        ``yield_after_frame_s``, a step that wrote a VN-100 frame sleeps that long after the
+        write, before the CAN nodes' step (the realtime thread: :data:`FRAME_YIELD_S`)."""
         with self._lock:
             if self._closed:
                 raise RuntimeError("WireTwins is closed")
@@ -779,7 +794,10 @@ class WireTwins:
             t0 = self._t0_ns
             self._scheduled(now, t0)
             if self._emulator is not None:
+                sent = self._emulator.stats.frames_sent
                 self._step_imu(now, t0)
+                if yield_after_frame_s > 0.0 and self._emulator.stats.frames_sent != sent:
+                    self._sleep(yield_after_frame_s)
             if self._bus is not None:
                 self._step_can(now)
 
@@ -842,7 +860,7 @@ class WireTwins:
                     self._advance_world(world_ns, now, period_ns)
                     world_ns = now
             try:
-                self.step(due_ns)
+                self.step(due_ns, yield_after_frame_s=self.frame_yield_s)
             except RuntimeError:
                 return  # closed under us
             due_ns += period_ns

@@ -851,6 +851,49 @@ async def test_realtime_twins_note_when_each_imu_frame_was_written() -> None:
     assert all(at[dev] <= handed for dev, handed in got)
 
 
+async def test_realtime_twins_give_up_the_cpu_after_each_imu_frame() -> None:
+    # The pty hands a frame to the host in kernel work queued on the writer's CPU: the real-time
+    # thread sleeps FRAME_YIELD_S right after each write, before the rest of its step. A
+    # lockstep step (step() called directly) never sleeps.
+    from drivers.base import MonotonicClock
+    from drivers.twins import FRAME_YIELD_S
+
+    clock = MonotonicClock()
+    twins = WireTwins(
+        imu_options=VectorNavImu.Config(),
+        world=_ideal_stand(),
+        clock=clock,
+        rng=np.random.default_rng(3),
+    )
+    slept: list[tuple[float, int, int]] = []  # (how long, frames written, last write time)
+
+    def sleep(s: float) -> None:
+        emu = twins._emulator
+        assert emu is not None and twins._vn is not None
+        slept.append((s, emu.stats.frames_sent, twins._vn.link.last_write_ns))
+        time.sleep(s)
+
+    twins._sleep = sleep
+    imu = VectorNavImu("imu", clock, twins.imu_options)
+    try:
+        await imu.open()
+        twins.step()
+        assert slept == []
+        twins.start_realtime()
+        for _ in range(41):  # the first is the lockstep step's frame
+            await imu.read()
+        twins.stop()
+    finally:
+        await imu.close()
+        twins.close()
+    assert len(slept) >= 40
+    assert all(s == FRAME_YIELD_S for s, _, _ in slept)
+    frames = [n for _, n, _ in slept]
+    assert frames == list(range(frames[0], frames[0] + len(frames)))  # once per frame
+    writes = [w for _, _, w in slept]
+    assert np.all(np.diff(writes) > 0)  # each after its own write
+
+
 class _SlowRecordingStand:
     """A stand whose plant step takes most of a period, noting the stand time of each IMU read."""
 
