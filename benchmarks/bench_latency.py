@@ -11,6 +11,7 @@ loop stamps a frame when its read returns, and cannot see how long the frame wai
 port before that; the twin notes its writes (FLOWRIG_TWIN_FRAME_TIMES) on the same monotonic
 clock. FLOWRIG_BENCH_LATENCY_S sets the length of each run (default 60 s; the target is stated over
 600 s); FLOWRIG_BENCH_LATENCY_PRIORITIES the priorities to run (default "0,50").
+FLOWRIG_BENCH_KEEP_CPUS_AWAKE=1 runs with ``loop.keep_cpus_awake`` on (off, as in rig.toml).
 
 Beside each run a witness per CPU (:mod:`benchmarks.stall_witness`, SCHED_FIFO 99) notes the
 times the machine itself did not run; each IMU gap longer than 10 ms is reported with whether
@@ -53,7 +54,11 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
     tmp = Path(tempfile.mkdtemp(prefix="flowrig-lat-"))
     log = tmp / "rt.mcap"
     config = tmp / "rig.toml"
-    config.write_text(f"[loop]\nrealtime_priority = {priority}\n", encoding="utf-8")
+    awake = os.environ.get("FLOWRIG_BENCH_KEEP_CPUS_AWAKE", "0") == "1"
+    config.write_text(
+        f"[loop]\nrealtime_priority = {priority}\nkeep_cpus_awake = {str(awake).lower()}\n",
+        encoding="utf-8",
+    )
     witnesses = Witnesses()
     if os.environ.get("FLOWRIG_BENCH_WITNESS", "1") != "0":
         witnesses.start()
@@ -212,6 +217,11 @@ def _stall_line(
 ) -> str:
     """What the witnesses saw, and how many of the run's IMU gaps fall in a machine stall.
     Stall times are given from ``t0_s`` (wall clock): the release, the log's t = 0."""
+    if not w.reports:  # FLOWRIG_BENCH_WITNESS=0, or the witnesses could not start
+        return (
+            f"machine stalls: not watched (no witness ran); IMU gaps > {GAP_S * 1e3:g} ms:"
+            f" {len(gaps)}"
+        )
     covered = sum(any(s.overlaps(a, b) for s in stalls) for a, b in gaps)
     # A stall that another CPU's witness shared: the whole machine stood still.
     shared = [s for s in stalls if any(o.cpu != s.cpu and o.overlaps(*s.span) for o in stalls)]

@@ -42,6 +42,9 @@ def test_the_report_counts_shared_stalls_and_the_gaps_inside_them() -> None:
     assert "IMU gaps > 10 ms: 2, 1 of them inside a machine stall" in line
     quiet = _stall_line([], [], w, t0_s=100.0)
     assert ": 0, 0 of them shared" in quiet and "longest" not in quiet
+    # Without witnesses the line says nothing was watched, not that nothing stalled.
+    unwatched = _stall_line([], [(109.99, 110.02)], Witnesses(), t0_s=100.0)
+    assert unwatched == "machine stalls: not watched (no witness ran); IMU gaps > 10 ms: 1"
 
 
 def test_the_witness_notes_every_wake_up_later_than_its_threshold() -> None:
