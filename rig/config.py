@@ -79,13 +79,14 @@ class LoopConfig:
         },
     )
     keep_cpus_awake: bool = field(
-        default=True,
+        default=False,
         metadata={
             "unit": "-",
             "doc": "with realtime_priority > 0, ask the kernel to keep idle CPUs out of sleep "
             "states while the loop runs (a CPU latency request of 0 us on /dev/cpu_dma_latency), "
             "so a frame's arrival does not wait for a CPU to wake; needs root; ignored when "
-            "realtime_priority = 0",
+            "realtime_priority = 0. Off by default: on a virtual machine whose host caps its CPU "
+            "time the polling CPUs spend it (docs/operating.md)",
         },
     )
 

@@ -86,6 +86,12 @@ def test_calibration_refuses_a_windy_window(tmp_path: Path) -> None:
 
 def test_realtime_dry_run_over_pty_and_slcan(tmp_path: Path) -> None:
     cfg = _cfg(tmp_path)
+    awake = os.access(CPU_LATENCY_DEVICE, os.W_OK)  # loop.keep_cpus_awake, where permitted
+    text = cfg.read_text()
+    assert "keep_cpus_awake = false " in text
+    cfg.write_text(
+        text.replace("keep_cpus_awake = false ", f"keep_cpus_awake = {str(awake).lower()} ")
+    )
     # Two more tries if a starved machine ended the run early (a fresh clone's test run here
     # once failed the preflight: the twin's IMU at 455 Hz, not 800); then the run's own error.
     p, log = realtime_dry_run(cfg.read_text(), tmp_path, 2.0, "--json", tries=3)
@@ -103,9 +109,8 @@ def test_realtime_dry_run_over_pty_and_slcan(tmp_path: Path) -> None:
             rf"the control loop: SCHED_FIFO priority {prio}; \d+ MB locked in memory",
             first["reason"],
         ), first
-        if os.access(CPU_LATENCY_DEVICE, os.W_OK):  # loop.keep_cpus_awake, on by default
-            said = [e["reason"] for e in events if e["kind"] == "scheduling"]
-            assert "idle CPUs kept awake (PM QoS 0 us)" in said, said
+        said = [e["reason"] for e in events if e["kind"] == "scheduling"]
+        assert ("idle CPUs kept awake (PM QoS 0 us)" in said) == awake, said
     states = [m.data for m in iter_messages(log, ["state"]) if m.data["mode"] == "ACTIVE"]
     imu = list(iter_messages(log, ["imu"]))
     assert len(imu) > 800  # frames from the VN-100 twin over the pty, at about 800 Hz
