@@ -99,14 +99,14 @@ __all__ = [
 
 #: Base ticks the VN-100 twin emits at most per step after the clock jumped (older are lost).
 MAX_CATCH_UP_TICKS: Final = 80
-# How long the real-time thread sleeps after writing a VN-100 frame before it goes on with
-# the step (the CAN nodes, the plant). The pty hands the frame to the host in kernel work that
-# is queued on the writer's CPU, under ordinary scheduling: behind a SCHED_FIFO twin that
-# keeps computing it waited there until the pass ended (a kernel trace: the frame's work
-# waited a median 144 us when it stayed on the twin's CPU). A device does not take the host's
-# CPU after it sends. Measured with `rig sim --realtime`, both processes at SCHED_FIFO and idle
-# CPUs kept awake (loop.keep_cpus_awake), 40 s runs: the p99 from the write to the ESC command
-# 489 us without, 323 and 299 us with.
+#: How long the real-time thread sleeps after writing a VN-100 frame before it goes on with
+#: the step (the CAN nodes, the plant; it holds the twins' lock meanwhile). The pty hands the
+#: frame to the host in kernel work queued on the writer's CPU under ordinary scheduling:
+#: behind a SCHED_FIFO twin that keeps computing it waited there until the pass ended (a
+#: kernel trace: a median 144 us when it stayed on the twin's CPU). A device does not take the
+#: host's CPU after it sends. In 40 s runs (idle CPUs kept awake) the p99 from the write to the
+#: ESC command was 489 us without, 323 and 299 us with; one 10-minute run each way did not
+#: show it (554 us at a6c4dd8, 534 us with it; docs/architecture.md, session 21).
 FRAME_YIELD_S: Final = 40e-6
 #: SocketCAN error classes (linux/can/error.h) used for the injected error frames.
 CAN_ERR_ACK: Final = 0x20

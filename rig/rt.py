@@ -151,9 +151,11 @@ def cpus_awake(what: str, device: str = CPU_LATENCY_DEVICE) -> Iterator[str]:
     A frame's way to the loop wakes CPUs twice: the serial driver's (or the pty's) kernel work
     that moves the bytes to the port, then the loop. A sleeping CPU takes a while to wake: on
     this project's virtual machine each wake of an idle CPU cost about 25 us (a kernel trace),
-    on a laptop's deep C-states it can be 100 us or more. Idle CPUs then poll instead of
-    sleeping, which costs power, not the loop's time. :class:`SchedulingError` (naming
-    ``loop.keep_cpus_awake``) when the device cannot be opened."""
+    a physical computer's deep idle states can take 100 us or more. Idle CPUs then poll
+    instead of sleeping, which costs power; on a virtual machine whose host caps its CPU time
+    it also spends that time (here: stalls of about 8 ms, so ``loop.keep_cpus_awake`` is off
+    by default). :class:`SchedulingError` (naming ``loop.keep_cpus_awake``) when the device
+    cannot be opened."""
     try:
         fd = os.open(device, os.O_WRONLY)
     except OSError as err:

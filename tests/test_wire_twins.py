@@ -812,13 +812,8 @@ async def test_realtime_twins_stream_on_the_wall_clock() -> None:
         twins.close()
 
 
-async def test_realtime_twins_note_when_each_imu_frame_was_written() -> None:
-    # With imu_write_times, the VN-100 twin notes each frame's TimeStartup and the monotonic
-    # time just before the write that completed it: every frame reaches the host after that
-    # time. (A time taken after the write was, here, at times later than the host's read:
-    # the twin's thread waited for the GIL the reading test held.)
-    from array import array
-
+def _realtime_imu_twins() -> tuple[WireTwins, VectorNavImu]:
+    """VN-100 twins on the wall clock (an ideal stand) and the driver that reads them."""
     from drivers.base import MonotonicClock
 
     clock = MonotonicClock()
@@ -828,8 +823,18 @@ async def test_realtime_twins_note_when_each_imu_frame_was_written() -> None:
         clock=clock,
         rng=np.random.default_rng(3),
     )
+    return twins, VectorNavImu("imu", clock, twins.imu_options)
+
+
+async def test_realtime_twins_note_when_each_imu_frame_was_written() -> None:
+    # With imu_write_times, the VN-100 twin notes each frame's TimeStartup and the monotonic
+    # time just before the write that completed it: every frame reaches the host after that
+    # time. (A time taken after the write was, here, at times later than the host's read:
+    # the twin's thread waited for the GIL the reading test held.)
+    from array import array
+
+    twins, imu = _realtime_imu_twins()
     twins.imu_write_times = array("q")
-    imu = VectorNavImu("imu", clock, twins.imu_options)
     got: list[tuple[int, int]] = []  # (TimeStartup, when the driver had handed the sample over)
     try:
         await imu.open()
@@ -855,16 +860,9 @@ async def test_realtime_twins_give_up_the_cpu_after_each_imu_frame() -> None:
     # The pty hands a frame to the host in kernel work queued on the writer's CPU: the real-time
     # thread sleeps FRAME_YIELD_S right after each write, before the rest of its step. A
     # lockstep step (step() called directly) never sleeps.
-    from drivers.base import MonotonicClock
     from drivers.twins import FRAME_YIELD_S
 
-    clock = MonotonicClock()
-    twins = WireTwins(
-        imu_options=VectorNavImu.Config(),
-        world=_ideal_stand(),
-        clock=clock,
-        rng=np.random.default_rng(3),
-    )
+    twins, imu = _realtime_imu_twins()
     slept: list[tuple[float, int, int]] = []  # (how long, frames written, last write time)
 
     def sleep(s: float) -> None:
@@ -874,7 +872,6 @@ async def test_realtime_twins_give_up_the_cpu_after_each_imu_frame() -> None:
         time.sleep(s)
 
     twins._sleep = sleep
-    imu = VectorNavImu("imu", clock, twins.imu_options)
     try:
         await imu.open()
         twins.step()
