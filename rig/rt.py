@@ -26,6 +26,7 @@ import contextlib
 import ctypes
 import gc
 import os
+import platform
 import struct
 from collections.abc import Iterator
 
@@ -77,10 +78,36 @@ def twin_priority(loop_priority: int) -> int:
     return max(1, loop_priority - 1) if loop_priority > 0 else 0
 
 
+# The time slice the I/O process asks for when it leaves a real-time policy (Linux >= 6.12
+# takes a fair task's slice from sched_setattr's sched_runtime, 0.1-100 ms; the default is
+# 0.7-3 ms). See ordinary_scheduling.
+RECORDER_SLICE_NS = 20_000_000
+_SCHED_SETATTR = {"x86_64": 314, "aarch64": 274}  # syscall numbers
+
+
 def ordinary_scheduling() -> None:
-    """Back to SCHED_OTHER if this process inherited a real-time policy (always permitted)."""
-    if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) != os.SCHED_OTHER:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    """Back to SCHED_OTHER if this process inherited a real-time policy (always permitted),
+    with a long time slice (:data:`RECORDER_SLICE_NS`) where the kernel takes one.
+
+    The I/O process is the busiest ordinary process beside a real-time loop, and the kernel
+    work that hands an IMU frame from the serial port (or the dry run's pty) to the loop runs
+    under ordinary scheduling too. Queued on the CPU where the I/O process was running, that
+    work waited for the end of its slice (a kernel trace: hundreds of microseconds while the
+    other CPU idled). A task woken beside one with a longer slice preempts it sooner (EEVDF).
+    Real-time dry runs, SCHED_FIFO 50, 60 s each, p99 from the twin's write of a frame to the
+    ESC command: 410-433 us in five runs with the default slice, 320-387 us in three with
+    20 ms (317 us in one with 100 ms)."""
+    if not hasattr(os, "sched_getscheduler") or os.sched_getscheduler(0) == os.SCHED_OTHER:
+        return
+    nr = _SCHED_SETATTR.get(platform.machine())
+    if nr is not None:
+        # struct sched_attr (SCHED_ATTR_SIZE_VER1, 56 bytes): size, policy, flags, nice,
+        # priority, runtime (ns), deadline, period, util_min, util_max.
+        attr = struct.pack("=IIQiIQQQII", 56, 0, 0, 0, 0, RECORDER_SLICE_NS, 0, 0, 0, 0)
+        buf = ctypes.create_string_buffer(attr, len(attr))
+        if ctypes.CDLL(None, use_errno=True).syscall(nr, 0, buf, 0) == 0:
+            return
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # an older kernel
 
 
 _MCL_CURRENT = 1

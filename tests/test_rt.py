@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import os
+import platform
+import re
 import struct
 import subprocess
 import sys
@@ -18,6 +20,7 @@ from drivers.registry import DeviceContext
 from rig.config import RigConfig, from_dict
 from rig.rt import (
     CPU_LATENCY_DEVICE,
+    RECORDER_SLICE_NS,
     SchedulingError,
     apply_realtime_priority,
     cpus_awake,
@@ -43,7 +46,9 @@ pid = os.fork()
 if pid == 0:
     from rig.rt import ordinary_scheduling
     ordinary_scheduling()  # what the I/O process does first
-    os.write(w, json.dumps(current_policy()).encode())
+    with open("/proc/self/sched") as f:
+        slice_ns = [int(l.split()[-1]) for l in f if l.startswith("se.slice")]
+    os.write(w, json.dumps([*current_policy(), slice_ns]).encode())
     os._exit(0)
 os.waitpid(pid, 0)
 child = json.loads(os.read(r, 1000))
@@ -67,7 +72,12 @@ def test_fifo_for_the_process_and_its_threads_ordinary_for_the_io_process() -> N
         pytest.skip(f"SCHED_FIFO not permitted here: {r['refused']}")
     assert r["me"] == ["SCHED_FIFO", 10] and "SCHED_FIFO priority 10" in r["said"]
     assert r["thread"] == ["SCHED_FIFO", 10]  # CAN readers, the twin's clock thread
-    assert r["child"] == ["SCHED_OTHER", 0]  # the I/O process is not real-time
+    policy, prio, slice_ns = r["child"]
+    assert [policy, prio] == ["SCHED_OTHER", 0]  # the I/O process is not real-time
+    # ... and takes a long slice where the kernel has per-task slices (Linux >= 6.12).
+    release = tuple(int(x) for x in re.findall(r"\d+", platform.release())[:2])
+    if slice_ns and release >= (6, 12) and platform.machine() in ("x86_64", "aarch64"):
+        assert slice_ns == [RECORDER_SLICE_NS]
 
 
 def test_out_of_range_priorities_are_config_errors() -> None:
