@@ -370,9 +370,7 @@ class WireTwins:
         self._scheduled_reconnect_ns: int | None = None
         self._imu_disconnect_done = False
         self.vn_ticks_skipped = 0
-        self.frame_yield_s = FRAME_YIELD_S
-        """The real-time thread's sleep after each VN-100 frame it writes (0: none)."""
-        self._sleep = time.sleep
+        self._sleep = time.sleep  # the real-time thread's yield after a frame (tests spy on it)
         self.imu_write_times: array[int] | None = None
         """With an ``array("q")`` here, each VN-100 frame wholly written to the pty appends
         its TimeStartup (ns) and the CLOCK_MONOTONIC time just before the write that completed
@@ -860,7 +858,7 @@ class WireTwins:
                     self._advance_world(world_ns, now, period_ns)
                     world_ns = now
             try:
-                self.step(due_ns, yield_after_frame_s=self.frame_yield_s)
+                self.step(due_ns, yield_after_frame_s=FRAME_YIELD_S)
             except RuntimeError:
                 return  # closed under us
             due_ns += period_ns
