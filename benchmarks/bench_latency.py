@@ -9,7 +9,10 @@ for the rig and the twin; skipped with a note where the system refuses it), side
 Each run also gives the latency from the VN-100 twin's write of the frame to the pty: the
 loop stamps a frame when its read returns, and cannot see how long the frame waited in the
 port before that; the twin notes its writes (FLOWRIG_TWIN_FRAME_TIMES) on the same monotonic
-clock. FLOWRIG_BENCH_LATENCY_S sets the length of each run (default 60 s; the target is stated over
+clock. As root, with tracefs, the real-time runs also date each frame's arrival in the port
+from kernel trace events (:mod:`benchmarks.port_trace`; FLOWRIG_BENCH_PORT_TRACE=0 leaves it
+out) and give the latency from there, with the three parts of the written -> command figure.
+FLOWRIG_BENCH_LATENCY_S sets the length of each run (default 60 s; the target is stated over
 600 s); FLOWRIG_BENCH_LATENCY_PRIORITIES the priorities to run (default "0,50").
 FLOWRIG_BENCH_KEEP_CPUS_AWAKE=1 runs with ``loop.keep_cpus_awake`` on (off, as in rig.toml).
 
@@ -31,6 +34,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from benchmarks.port_trace import PortTrace, parse_events, port_arrivals, symbol_address, tracefs
 from benchmarks.stall_witness import Stall, Witnesses
 from rig.logio import iter_messages, read_metadata
 from rig.session import FRAME_TIMES_ENV
@@ -62,12 +66,15 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
     witnesses = Witnesses()
     if os.environ.get("FLOWRIG_BENCH_WITNESS", "1") != "0":
         witnesses.start()
+    trace, why_not = _port_trace(priority, duration_s)
     frame_times = tmp / "imu_frame_times.npy"
     env = {**os.environ, FRAME_TIMES_ENV: str(frame_times)}
     hog = None
     if busy:
         hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
+        if trace is not None:
+            trace.start()
         p = subprocess.run(
             [
                 sys.executable,
@@ -89,6 +96,7 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
             env=env,
         )
     finally:
+        trace_text = trace.stop() if trace is not None else ""
         if hog is not None:
             hog.kill()
             hog.wait()
@@ -122,6 +130,7 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
     target = 1000.0 if busy else 300.0
     end = "completed" if p.returncode == 0 else f"ended early: {p.stderr.strip().splitlines()[-1]}"
     p50, p99 = _pct(lat, 0.5), _pct(lat, 0.99)
+    ticks = _written_ticks(log, ctl, imu_msgs, frame_times)
     return (
         f"latency {label} {len(lat):7d} ticks  p50 {p50:7.0f} us  p99 {p99:7.0f} us"
         f"  max {max(lat):8.0f} us  (p99 target {target:.0f} us, ratio {p99 / target:.2f})"
@@ -129,40 +138,113 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
         f"\n    {_stall_line(stalls, gaps, witnesses, ctl[0].log_time_ns * 1e-9)}"
         f"\n    {_window_line([m.log_time_ns * 1e-9 for m in ctl], lat, witnesses)}"
         f"\n    {_before_can_line(p.stdout, len(imu))}"
-        f"\n    {_written_line(log, ctl, imu_msgs, frame_times, target)}"
+        f"\n    {_written_line(ticks, len(ctl), target)}"
+        f"\n    {_port_line(ticks, trace, trace_text, why_not, target)}"
     )
 
 
-def _written_line(
-    log: Path, ctl: list[Any], imu: list[Any], frame_times: Path, target: float
-) -> str:
-    """The latency from the VN-100 twin's write of each frame to the pty (when the frame was
-    wholly on the host's side of the line) to the tick's ESC command: the figure above plus
-    the time the frame waited in the port before the loop read it, which the loop cannot see.
-    The twin's write times (FLOWRIG_TWIN_FRAME_TIMES) and the loop's stamps are both
-    CLOCK_MONOTONIC; the log's metadata gives its times' offset from that clock."""
+def _written_ticks(
+    log: Path, ctl: list[Any], imu: list[Any], frame_times: Path
+) -> tuple[Any, Any, Any] | str:
+    """For each tick whose frame the VN-100 twin noted writing: the read that completed the
+    frame, the twin's write of it to the pty (both ns, CLOCK_MONOTONIC) and the loop's
+    latency (us); or why there are none. The twin's write times (FLOWRIG_TWIN_FRAME_TIMES)
+    and the loop's stamps share that clock; the log's metadata gives its times' offset."""
     import numpy as np
 
     if not frame_times.exists():
-        return "written to the pty -> ESC command: n/a (the twin saved no write times)"
+        return "the twin saved no write times"
     try:
         offset = int(read_metadata(log)["flowrig"]["log_time_minus_monotonic_ns"])
     except (KeyError, ValueError):
-        return "written to the pty -> ESC command: n/a (no clock offset in the log)"
+        return "no clock offset in the log"
     written = dict(np.load(frame_times).tolist())  # TimeStartup ns -> monotonic ns
     device = {m.log_time_ns: m.data["device_time_ns"] for m in imu}
-    lat = []
+    rows = []
     for m in ctl:  # a tick's control and imu messages share its sample's time
         w = written.get(device.get(m.log_time_ns, -1))
         if w is not None:
-            lat.append((m.log_time_ns - offset - w) * 1e-3 + m.data["latency_us"])
-    if not lat:
-        return "written to the pty -> ESC command: n/a (no tick matched a written frame)"
-    p99 = _pct(lat, 0.99)
+            rows.append((m.log_time_ns - offset, w, m.data["latency_us"]))
+    if not rows:
+        return "no tick matched a written frame"
+    a = np.array(rows, dtype=np.float64)
+    return a[:, 0], a[:, 1], a[:, 2]
+
+
+def _written_line(ticks: tuple[Any, Any, Any] | str, n_ticks: int, target: float) -> str:
+    """The latency from the VN-100 twin's write of each frame to the pty (when the frame was
+    wholly on the host's side of the line) to the tick's ESC command: the loop's figure plus
+    the time the frame took to reach the port and waited there before the loop read it."""
+    if isinstance(ticks, str):
+        return f"written to the pty -> ESC command: n/a ({ticks})"
+    read, written, lat = ticks
+    total = ((read - written) * 1e-3 + lat).tolist()
+    p99 = _pct(total, 0.99)
     return (
-        f"written to the pty -> ESC command ({len(lat)} of {len(ctl)} ticks):"
-        f" p50 {_pct(lat, 0.5):.0f} us  p99 {p99:.0f} us  max {max(lat):.0f} us"
+        f"written to the pty -> ESC command ({len(total)} of {n_ticks} ticks):"
+        f" p50 {_pct(total, 0.5):.0f} us  p99 {p99:.0f} us  max {max(total):.0f} us"
         f"  (ratio to the p99 target {p99 / target:.2f})"
+    )
+
+
+def _port_trace(priority: int, duration_s: float) -> tuple[PortTrace | None, str]:
+    """The kernel trace of the frames' arrival in the port for a run, or why there is none."""
+    if os.environ.get("FLOWRIG_BENCH_PORT_TRACE", "1") == "0":
+        return None, "FLOWRIG_BENCH_PORT_TRACE=0"
+    if priority <= 0:
+        return None, "traced only with a real-time priority"
+    root = tracefs()
+    if root is None:
+        return None, "no writable tracefs (needs root)"
+    addr = symbol_address("flush_to_ldisc")
+    if addr is None:
+        return None, "flush_to_ldisc's address is hidden (/proc/kallsyms)"
+    return PortTrace(priority, duration_s, root, addr), ""
+
+
+def _port_line(
+    ticks: tuple[Any, Any, Any] | str,
+    trace: PortTrace | None,
+    text: str,
+    why_not: str,
+    target: float,
+) -> str:
+    """From the frame's arrival in the host's port (benchmarks.port_trace) to the ESC command,
+    and the three parts of the written -> command figure: write -> port, port -> read (the
+    loop woke, or finished what it was doing) and read -> command (the loop's figure)."""
+    import numpy as np
+
+    name = "in the port -> ESC command"
+    if trace is None:
+        return f"{name}: not traced ({why_not})"
+    if isinstance(ticks, str):
+        return f"{name}: n/a ({ticks})"
+    read, written, lat = ticks
+    arr = port_arrivals(parse_events(text.splitlines()), written, read)
+    if arr is None:
+        return f"{name}: n/a (the trace holds no work that follows the twin's writes)"
+    ok = ~np.isnan(arr.ns)
+    if not ok.any():
+        return f"{name}: n/a (no tick inside the trace)"
+    to_port = ((arr.ns - written) * 1e-3)[ok].tolist()
+    to_read = ((read - arr.ns) * 1e-3)[ok].tolist()
+    port_cmd = ((read - arr.ns) * 1e-3 + lat)[ok].tolist()
+    loop = lat[ok].tolist()
+    p99 = _pct(port_cmd, 0.99)
+
+    def pp(xs: list[float]) -> str:
+        return f"{_pct(xs, 0.5):.0f}/{_pct(xs, 0.99):.0f}"
+
+    lost = f", {trace.overruns} events lost" if trace.overruns else ""
+    return (
+        f"{name} ({int(ok.sum())} of {len(read)} ticks; tracefs{lost}):"
+        f" p50 {_pct(port_cmd, 0.5):.0f} us  p99 {p99:.0f} us  max {max(port_cmd):.0f} us"
+        f"  (ratio to the p99 target {p99 / target:.2f})"
+        f"\n    p50/p99 us: written -> in the port {pp(to_port)},"
+        f" in the port -> read {pp(to_read)},"
+        f" read -> command {pp(loop)}; arrival dated by the loop's wake {arr.woken},"
+        f" by the port's work (loop busy) {arr.started_after_write + arr.running_at_write},"
+        f" by the write (no work seen) {arr.not_found}"
     )
 
 
