@@ -41,10 +41,12 @@ TRACEFS_DIRS = (Path("/sys/kernel/tracing"), Path("/sys/kernel/debug/tracing"))
 KALLSYMS = Path("/proc/kallsyms")
 #: A queued work counts as following a frame's write when queued this soon after it.
 FOLLOWS_WRITE_NS = 50_000
-#: Ring buffer per CPU: at least this much, and this much more per second of run (the events
-#: of a real-time run at 800 Hz take about 0.3 MB a second).
-BUFFER_MIN_KB = 65_536
-BUFFER_KB_PER_S = 1_024
+#: Ring buffer per CPU: at least this much, and this much more per second of run. A 20 s
+#: real-time run here (800 Hz) put 4.2 and 3.7 MB in the two CPUs' buffers, about 170 KB a
+#: second each. Allocating 1 MB a second for 600 s stalled the machine 1.8 s before the run
+#: (the stall witnesses saw it).
+BUFFER_MIN_KB = 32_768
+BUFFER_KB_PER_S = 512
 
 _WORK_EVENTS = ("workqueue_queue_work", "workqueue_execute_start", "workqueue_execute_end")
 _LINE = re.compile(r"^\s*(.+?)-(\d+)\s+\[(\d+)\]\s+\S+\s+(\d+)\.(\d+): (\w+): (.*)$")
