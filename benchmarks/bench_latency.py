@@ -63,18 +63,20 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
         f"[loop]\nrealtime_priority = {priority}\nkeep_cpus_awake = {str(awake).lower()}\n",
         encoding="utf-8",
     )
-    witnesses = Witnesses()
-    if os.environ.get("FLOWRIG_BENCH_WITNESS", "1") != "0":
-        witnesses.start()
-    trace, why_not = _port_trace(priority, duration_s)
     frame_times = tmp / "imu_frame_times.npy"
     env = {**os.environ, FRAME_TIMES_ENV: str(frame_times)}
+    trace, why_not = _port_trace(priority, duration_s)
+    if trace is not None:
+        # Before the witnesses: allocating the trace's ring buffer stalls the machine (1.2 s
+        # for 300 MB a CPU here), which they would report beside the run.
+        trace.start()
+    witnesses = Witnesses()
     hog = None
-    if busy:
-        hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
-        if trace is not None:
-            trace.start()
+        if os.environ.get("FLOWRIG_BENCH_WITNESS", "1") != "0":
+            witnesses.start()
+        if busy:
+            hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
         p = subprocess.run(
             [
                 sys.executable,
