@@ -69,7 +69,10 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
     if trace is not None:
         # Before the witnesses: allocating the trace's ring buffer stalls the machine (1.2 s
         # for 300 MB a CPU here), which they would report beside the run.
-        trace.start()
+        try:
+            trace.start()
+        except OSError as err:  # a setting the kernel refused; those made are put back
+            trace, why_not = None, f"tracefs refused a setting: {err}"
     witnesses = Witnesses()
     hog = None
     try:
@@ -98,11 +101,11 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
             env=env,
         )
     finally:
-        trace_text = trace.stop() if trace is not None else ""
         if hog is not None:
             hog.kill()
             hog.wait()
         stalls = witnesses.stop()
+        trace_text = trace.stop() if trace is not None else ""
     sched = f"SCHED_FIFO {priority}" if priority else "ordinary    "
     label = ("with a CPU hog" if busy else "idle          ") + "  " + sched
     if not log.exists():

@@ -109,13 +109,19 @@ class PortTrace:
         return out
 
     def start(self) -> None:
+        """Set the events up and start tracing. An OSError (a value the kernel refused)
+        leaves every setting as it was, and is raised."""
         files = self._files()
         for path in files:
             self._saved[path] = _setting(path)
-        for path, value in files.items():
-            path.write_text(value + "\n", encoding="ascii")
-        (self.root / "trace").write_text("", encoding="ascii")  # clears the buffer
-        (self.root / "tracing_on").write_text("1\n", encoding="ascii")
+        try:
+            for path, value in files.items():
+                path.write_text(value + "\n", encoding="ascii")
+            (self.root / "trace").write_text("", encoding="ascii")  # clears the buffer
+            (self.root / "tracing_on").write_text("1\n", encoding="ascii")
+        except OSError:
+            self.stop()
+            raise
 
     def stop(self) -> str:
         """Stop tracing, read the events, put every setting back; the trace's text."""

@@ -48,7 +48,7 @@ def _wake(ns: int, tid: int, worker: int = 77) -> str:
     )
 
 
-def _frames() -> tuple[list[str], np.ndarray, np.ndarray, list[float]]:
+def _frames() -> tuple[list[str], np.ndarray, np.ndarray, list[int]]:
     """20 frames a period apart, in three kinds; the expected arrival of each."""
     lines: list[str] = []
     writes, reads, expected = [], [], []
@@ -212,3 +212,26 @@ def test_symbol_address(tmp_path: Path) -> None:
     k.write_text("0000000000000000 t flush_to_ldisc\n")  # kptr_restrict hides addresses
     assert symbol_address("flush_to_ldisc", k) is None
     assert symbol_address("flush_to_ldisc", tmp_path / "absent") is None
+
+
+def test_a_refused_setting_puts_back_the_ones_made(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    _fake_tracefs(tmp_path)
+    waking = tmp_path / "events/sched/sched_waking/filter"
+    write = Path.write_text
+
+    def refuse(self: Path, text: str, *args: object, **kwargs: object) -> int:
+        if self == waking and text.startswith("prio"):
+            raise OSError(22, "Invalid argument")  # as the kernel refuses a filter
+        return write(self, text, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(Path, "write_text", refuse)
+    trace = PortTrace(50, 10.0, tmp_path, 0x1234)
+    with pytest.raises(OSError):
+        trace.start()
+    start = tmp_path / "events/workqueue/workqueue_execute_start"
+    assert (start / "filter").read_text().strip() == "common_pid == 1"
+    assert (start / "enable").read_text().strip() == "0"
+    assert (tmp_path / "tracing_on").read_text().strip() == "1"
+    assert (tmp_path / "buffer_size_kb").read_text().strip() == "7"
