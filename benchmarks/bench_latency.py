@@ -24,6 +24,7 @@ such a stall covers it. FLOWRIG_BENCH_WITNESS=0 runs without the witnesses.
 from __future__ import annotations
 
 import base64
+import io
 import itertools
 import json
 import os
@@ -225,7 +226,8 @@ def _port_line(
     if isinstance(ticks, str):
         return f"{name}: n/a ({ticks})"
     read, written, lat = ticks
-    arr = port_arrivals(parse_events(text.splitlines()), written, read)
+    # Line by line: a 600 s trace is millions of lines, and a list of them doubles its memory.
+    arr = port_arrivals(parse_events(io.StringIO(text)), written, read)
     if arr is None:
         return f"{name}: n/a (the trace holds no work that follows the twin's writes)"
     ok = ~np.isnan(arr.ns)
