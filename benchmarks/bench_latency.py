@@ -35,6 +35,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from benchmarks.host_floor import FloorUnavailable, floor_line, run_floor
 from benchmarks.port_trace import PortTrace, parse_events, port_arrivals, symbol_address, tracefs
 from benchmarks.stall_witness import Stall, Witnesses
 from rig.logio import iter_messages, read_metadata
@@ -137,6 +138,7 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
     end = "completed" if p.returncode == 0 else f"ended early: {p.stderr.strip().splitlines()[-1]}"
     p50, p99 = _pct(lat, 0.5), _pct(lat, 0.99)
     ticks = _written_ticks(log, ctl, imu_msgs, frame_times)
+    floors = _floor_lines(duration_s, busy, priority, p50, ticks)
     return (
         f"latency {label} {len(lat):7d} ticks  p50 {p50:7.0f} us  p99 {p99:7.0f} us"
         f"  max {max(lat):8.0f} us  (p99 target {target:.0f} us, ratio {p99 / target:.2f})"
@@ -146,7 +148,42 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
         f"\n    {_before_can_line(p.stdout, len(imu))}"
         f"\n    {_written_line(ticks, len(ctl), target)}"
         f"\n    {_port_line(ticks, trace, trace_text, why_not, target)}"
+        + "".join(f"\n    {line}" for line in floors)
     )
+
+
+def _floor_lines(
+    duration_s: float,
+    busy: bool,
+    priority: int,
+    loop_p50_us: float,
+    ticks: tuple[Any, Any, Any] | str,
+) -> list[str]:
+    """The host's floor for the same path (benchmarks.host_floor), run after the rig under the
+    same conditions: with no work, and with the rig's median tick as each frame's work; each
+    against the rig's written -> command p99. FLOWRIG_BENCH_FLOOR=0 leaves them out;
+    FLOWRIG_BENCH_FLOOR_S sets their length (default: the run's, at most 60 s)."""
+    if os.environ.get("FLOWRIG_BENCH_FLOOR", "1") == "0":
+        return ["host floor: not measured (FLOWRIG_BENCH_FLOOR=0)"]
+    seconds = float(os.environ.get("FLOWRIG_BENCH_FLOOR_S", str(min(duration_s, 60.0))))
+    rig_p99 = None
+    if not isinstance(ticks, str):
+        read, written, lat = ticks
+        rig_p99 = _pct(((read - written) * 1e-3 + lat).tolist(), 0.99)
+    lines = []
+    for work in (0.0, round(loop_p50_us)):
+        try:
+            f = run_floor(
+                seconds,
+                priority=priority,
+                frame_bytes=_usual_frame_bytes(),
+                work_us=work,
+                busy=busy,
+            )
+        except FloorUnavailable as err:
+            return [f"host floor: not measured ({err})"]
+        lines.append(floor_line(f, rig_p99))
+    return lines
 
 
 def _written_ticks(
