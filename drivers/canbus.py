@@ -38,7 +38,7 @@ import threading
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Final
+from typing import Any, ClassVar, Final
 
 import can
 
@@ -192,6 +192,16 @@ class SharedCanBus:
     tap: Callable[[str, can.Message], None] | None = None
     """Called with ("rx" | "tx", frame) for every frame (raw-frame logging); None: off."""
 
+    between_frames: Callable[[], object] | None = None
+    """Called after every :attr:`BETWEEN_EVERY` frames a poll dispatches; None: off. The
+    real-time runner reads an IMU frame that arrived meanwhile here, and runs its tick: a
+    burst of probe and ESC transfers (12-24 frames, 11 us each in a real-time dry run) would
+    otherwise keep it waiting in the port for up to a few hundred microseconds. The tick may
+    poll this bus again: that nested poll returns at once, leaving the frames dispatched so
+    far to the subscriptions' drains and the rest to this poll."""
+
+    BETWEEN_EVERY: ClassVar[int] = 4
+
     def __init__(self, key: tuple[str, str], bus: can.BusABC, bitrate: int) -> None:
         self.key = key
         self.bus = bus
@@ -202,6 +212,7 @@ class SharedCanBus:
         self._by_type: dict[int, list[Subscription]] = {}
         self._catch_all: list[Subscription] = []
         self._closed = False
+        self._polling = False
 
     @property
     def name(self) -> str:
@@ -241,13 +252,22 @@ class SharedCanBus:
 
     def poll(self) -> int:
         """Drain the interface and dispatch; returns the number of frames received. Never
-        raises: receive errors are counted (``stats.recv_errors``, ``Subscription.bus_errors``)."""
-        if self._closed:
+        raises: receive errors are counted (``stats.recv_errors``, ``Subscription.bus_errors``).
+        A poll from inside :attr:`between_frames` returns 0 and reads nothing."""
+        if self._closed or self._polling:
             return 0
+        self._polling = True
+        try:
+            return self._poll()
+        finally:
+            self._polling = False
+
+    def _poll(self) -> int:
         recv = self.bus.recv
         st = self.stats
         by_type = self._by_type
         catch_all = self._catch_all
+        between, every = self.between_frames, self.BETWEEN_EVERY
         n = 0
         while n < _MAX_POLL:
             try:
@@ -275,6 +295,10 @@ class SharedCanBus:
                 subs = catch_all
             for s in subs:
                 s._put(msg)
+            if between is not None and n % every == 0:
+                between()
+                if self._closed:  # the tick ended the run and let go of the bus
+                    break
         st.frames_rx += n
         return n
 

@@ -266,6 +266,12 @@ class LiveRunner:
         polled_in_tick, loop.poll_probes_in_tick = loop.poll_probes_in_tick, False
         for fd, calls in readers.items():
             aloop.add_reader(fd, receiving.on_readable, calls)
+        # A frame that arrives while a CAN burst is dispatched is read, and ticked on, between
+        # the burst's frames (drivers.canbus.SharedCanBus.between_frames): only a driver that
+        # delivers directly runs the tick there; a queued sample would wait for read() anyway.
+        buses = loop.can_buses() if loop.imu.delivers_directly else []
+        for bus in buses:
+            bus.between_frames = receiving.between_frames
         try:
             if loop.imu.delivers_directly:
                 await self._serve_direct(timeout, check_sink, wall0, max_duration_s)
@@ -295,6 +301,8 @@ class LiveRunner:
             self.request_stop(f"error: {type(err).__name__}")
         finally:
             receiving.active = False
+            for bus in buses:
+                bus.between_frames = None
             loop.poll_probes_in_tick = polled_in_tick
             for fd in readers:
                 aloop.remove_reader(fd)
@@ -369,11 +377,29 @@ class _Receivers:
         self.active = True
         self.deferred = 0
         """Times a reader waited for a tick (for tests and diagnostics)."""
+        self.armed = False
+        """True while a reader's call runs: :meth:`between_frames` may read the IMU."""
         self.imu_reads_before_can = 0
-        """Times an IMU frame was read before a reader's call (for tests and diagnostics)."""
+        """Times an IMU frame was read before a reader's call or between the frames of a bus
+        poll (:meth:`between_frames`; for tests and diagnostics)."""
 
     def on_readable(self, calls: list[Callable[[], object]]) -> None:
         self._receive(calls, 0, True)
+
+    def between_frames(self) -> None:
+        """The buses' :attr:`drivers.canbus.SharedCanBus.between_frames`: read an IMU frame
+        that arrived while a reader's poll dispatched a burst (its tick runs from here).
+
+        Only inside a reader's call (:attr:`armed`), and not again until that tick is done: a
+        tick polls the buses itself, and a frame read from there would start a tick inside
+        the tick."""
+        if self.active and self.armed:
+            self.armed = False
+            try:
+                if self.take_imu():
+                    self.imu_reads_before_can += 1
+            finally:
+                self.armed = True
 
     def _receive(self, calls: list[Callable[[], object]], start: int, may_defer: bool) -> None:
         """``calls[start:]``, then ``after``. Queued behind a waiting sample's tick once at
@@ -389,7 +415,11 @@ class _Receivers:
                 self.aloop.call_soon(self._receive, calls, i, False)
                 return
             if i < len(calls):
-                calls[i]()
+                self.armed = True
+                try:
+                    calls[i]()
+                finally:
+                    self.armed = False
         self.after()
 
 

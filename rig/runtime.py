@@ -416,14 +416,15 @@ class Loop:
         if hasattr(self.imu, "raw_tap"):
             name = self.imu.name
             self.imu.raw_tap = lambda t_ns, data: raw.append((0, t_ns, name, data))
-        buses = {
-            id(b): b
-            for b in (getattr(d, "bus", None) for d in (self.probes, self.escs))
-            if b is not None
-        }
-        for b in buses.values():
-            if hasattr(b, "tap"):
-                b.tap = lambda direction, f: raw.append((1, clock.now_ns(), direction, f))
+        for b in self.can_buses():
+            b.tap = lambda direction, f: raw.append((1, clock.now_ns(), direction, f))
+
+    def can_buses(self) -> list[Any]:
+        """The shared CAN buses (:class:`drivers.canbus.SharedCanBus`) of the probes and the
+        ESCs, each once; none for devices without one."""
+        found = (getattr(d, "bus", None) for d in (self.probes, self.escs))
+        buses = {id(b): b for b in found if b is not None and hasattr(b, "tap")}
+        return list(buses.values())
 
     def _flush_raw(self) -> None:
         sink = self.sink

@@ -278,3 +278,129 @@ def test_the_vectornav_driver_reads_a_waiting_frame_on_request() -> None:
         imu._fd = None
         os.close(port)
         os.close(master)
+
+
+def test_a_bus_poll_lets_a_tick_in_between_its_frames_and_reads_nothing_nested() -> None:
+    """drivers.canbus.SharedCanBus.between_frames: called after every BETWEEN_EVERY frames
+    of a poll; a poll from inside it (the tick's own polls) returns 0 and takes nothing off
+    the interface, so the frames dispatched so far are the subscriptions' and the rest
+    follow, in order."""
+    import can
+
+    from drivers.canbus import SharedCanBus
+
+    tx = can.Bus(interface="virtual", channel="between-frames-test")
+    rx = can.Bus(interface="virtual", channel="between-frames-test")
+    try:
+        shared = SharedCanBus(("virtual", "between-frames-test"), rx, 1_000_000)
+        sub = shared.subscribe(None)
+        for i in range(10):
+            tx.send(can.Message(arbitration_id=0x100 + i, is_extended_id=True, data=[i]))
+        seen: list[list[int]] = []
+
+        def between() -> None:
+            assert shared.poll() == 0
+            seen.append([m.data[0] for m in sub.drain()])
+
+        shared.between_frames = between
+        assert shared.poll() == 10
+        assert seen == [[0, 1, 2, 3], [4, 5, 6, 7]]  # SharedCanBus.BETWEEN_EVERY = 4
+        assert [m.data[0] for m in sub.drain()] == [8, 9]
+        shared.between_frames = None
+        for i in range(5):
+            tx.send(can.Message(arbitration_id=0x100, is_extended_id=True, data=[i]))
+        assert shared.poll() == 5 and len(seen) == 2
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+
+
+async def test_a_tick_between_the_frames_of_a_burst_leaves_its_transfers_whole() -> None:
+    """The DroneCAN drivers over the twins' SLCAN port: a tick that runs between a burst's
+    frames polls the probes and the ESCs (nested polls) and decodes what was dispatched so
+    far; the poll it interrupted decodes the rest. Every probe and ESC comes through and no
+    transfer is broken."""
+    clock = ManualClock(0)
+    twins = _twins(clock)
+    try:
+        path = twins.slcan_path
+        assert path is not None
+        pool = CanBusPool()
+        cfg: dict[str, Any] = {"interface": "slcan", "channel": path}
+        probes = DroneCanProbes("probes", clock, DroneCanProbes.Config(**cfg), GEOMETRY, pool=pool)
+        escs = DroneCanEscs("escs", clock, DroneCanEscs.Config(**cfg), pool=pool)
+        await probes.open()
+        await escs.open()
+        assert twins.slcan is not None and twins.slcan.wait_until_open(5.0)
+        bus = probes.bus
+        assert bus is not None and bus is escs.bus
+        for _ in range(24):  # 30 ms: three probe bursts, ESC status, node status
+            clock.advance(1_250_000)
+            twins.step()
+        await asyncio.sleep(0.1)  # the twin's bridge writes them to the port
+        ticks: list[int] = []
+
+        def tick() -> None:
+            ticks.append(sum(s is not None for s in probes.latest()))
+            escs.telemetry()
+
+        bus.between_frames = tick
+        probes.latest()
+        escs.telemetry()
+        assert len(ticks) >= 3
+        assert ticks[-1] >= 1  # the tick saw samples decoded from the frames before it
+        assert all(s is not None for s in probes.received())
+        assert all(t is not None for t in escs.telemetry())
+        for link in (probes._link, escs._link):
+            st = link.decoder.stats
+            assert (st.crc_errors, st.malformed, st.toggle_errors, st.missing_start) == (0,) * 4
+        bus.between_frames = None
+        await probes.close()
+        await escs.close()
+    finally:
+        twins.close()
+
+
+def test_the_receivers_read_an_imu_frame_between_a_bursts_frames_while_the_run_lasts() -> None:
+    """_Receivers.between_frames reads the IMU only inside a reader's call, never inside the
+    tick that read starts (which polls the buses itself), and not after the run."""
+    from rig.live import _Receivers
+
+    pending: list[int] = []  # IMU frames on the port
+    depth = [0]
+    nested_takes = [0]
+
+    def take() -> bool:
+        if depth[0]:
+            nested_takes[0] += 1
+        if not pending:
+            return False
+        pending.pop()
+        depth[0] += 1
+        rx.between_frames()  # the tick's own poll of a bus
+        depth[0] -= 1
+        return True
+
+    aloop = asyncio.new_event_loop()
+    try:
+        rx = _Receivers(aloop, lambda: False, lambda: None, take)
+        pending.append(1)
+        rx.between_frames()  # not inside a reader's call: a tick's own poll
+        assert pending == [1] and rx.imu_reads_before_can == 0
+        pending.clear()
+
+        def reader() -> None:  # a poll: two frames arrive during its burst
+            pending.extend((1, 1))
+            rx.between_frames()
+            assert rx.armed  # armed again once the tick is done
+
+        rx.on_readable([reader])
+        # one read between the frames, one before the fusion (after the reader's call)
+        assert pending == [] and rx.imu_reads_before_can == 2 and not rx.armed
+        assert nested_takes == [0]
+        rx.active = False  # the run ended: the devices are closing, nothing is read
+        pending.append(1)
+        rx.on_readable([rx.between_frames])
+        assert pending == [1] and rx.imu_reads_before_can == 2
+    finally:
+        aloop.close()
