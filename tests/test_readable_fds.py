@@ -46,20 +46,28 @@ def _twins(clock: ManualClock) -> WireTwins:
     )
 
 
+async def _slcan_drivers(
+    clock: ManualClock, twins: WireTwins
+) -> tuple[DroneCanProbes, DroneCanEscs, CanBusPool]:
+    """The DroneCAN probes and ESCs on the twins' SLCAN port, open, the bridge up."""
+    path = twins.slcan_path
+    assert path is not None
+    pool = CanBusPool()
+    cfg: dict[str, Any] = {"interface": "slcan", "channel": path}
+    probes = DroneCanProbes("probes", clock, DroneCanProbes.Config(**cfg), GEOMETRY, pool=pool)
+    escs = DroneCanEscs("escs", clock, DroneCanEscs.Config(**cfg), pool=pool)
+    assert probes.readable_fds() == [] and escs.readable_fds() == []  # not open yet
+    await probes.open()
+    await escs.open()
+    assert twins.slcan is not None and twins.slcan.wait_until_open(5.0)
+    return probes, escs, pool
+
+
 async def test_slcan_drivers_share_one_descriptor_and_decode_on_arrival() -> None:
     clock = ManualClock(0)
     twins = _twins(clock)
     try:
-        path = twins.slcan_path
-        assert path is not None
-        pool = CanBusPool()
-        cfg: dict[str, Any] = {"interface": "slcan", "channel": path}
-        probes = DroneCanProbes("probes", clock, DroneCanProbes.Config(**cfg), GEOMETRY, pool=pool)
-        escs = DroneCanEscs("escs", clock, DroneCanEscs.Config(**cfg), pool=pool)
-        assert probes.readable_fds() == [] and escs.readable_fds() == []  # not open yet
-        await probes.open()
-        await escs.open()
-        assert twins.slcan is not None and twins.slcan.wait_until_open(5.0)
+        probes, escs, pool = await _slcan_drivers(clock, twins)
         (fd_p, call_p), (fd_e, call_e) = probes.readable_fds()[0], escs.readable_fds()[0]
         assert fd_p == fd_e  # one adapter, one bus
         loop = Loop.__new__(Loop)  # only readable_fds is under test
@@ -323,15 +331,7 @@ async def test_a_tick_between_the_frames_of_a_burst_leaves_its_transfers_whole()
     clock = ManualClock(0)
     twins = _twins(clock)
     try:
-        path = twins.slcan_path
-        assert path is not None
-        pool = CanBusPool()
-        cfg: dict[str, Any] = {"interface": "slcan", "channel": path}
-        probes = DroneCanProbes("probes", clock, DroneCanProbes.Config(**cfg), GEOMETRY, pool=pool)
-        escs = DroneCanEscs("escs", clock, DroneCanEscs.Config(**cfg), pool=pool)
-        await probes.open()
-        await escs.open()
-        assert twins.slcan is not None and twins.slcan.wait_until_open(5.0)
+        probes, escs, _pool = await _slcan_drivers(clock, twins)
         bus = probes.bus
         assert bus is not None and bus is escs.bus
         for _ in range(24):  # 30 ms: three probe bursts, ESC status, node status
