@@ -35,6 +35,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from benchmarks.common import cpu_hog
+from benchmarks.common import quantile as _pct
 from benchmarks.host_floor import FloorUnavailable, floor_line, run_floor
 from benchmarks.port_trace import PortTrace, parse_events, port_arrivals, symbol_address, tracefs
 from benchmarks.stall_witness import Stall, Witnesses
@@ -49,11 +51,6 @@ GAP_S = 0.010
 # here are at most about 0.9 ms late while the machine runs).
 WINDOW_S = 10.0
 CLEAN_MS = 1.0
-
-
-def _pct(xs: list[float], q: float) -> float:
-    s = sorted(xs)
-    return s[min(len(s) - 1, int(q * (len(s) - 1)))]
 
 
 def _run(duration_s: float, busy: bool, priority: int) -> str:
@@ -76,36 +73,31 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
         except OSError as err:  # a setting the kernel refused; those made are put back
             trace, why_not = None, f"tracefs refused a setting: {err}"
     witnesses = Witnesses()
-    hog = None
     try:
         if os.environ.get("FLOWRIG_BENCH_WITNESS", "1") != "0":
             witnesses.start()
-        if busy:
-            hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-        p = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "rig",
-                "sim",
-                "--realtime",
-                "--duration",
-                str(duration_s),
-                "--log",
-                str(log),
-                "--config",
-                str(config),
-                "--json",
-            ],
-            capture_output=True,
-            text=True,
-            timeout=duration_s + 120,
-            env=env,
-        )
+        with cpu_hog(busy):
+            p = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "rig",
+                    "sim",
+                    "--realtime",
+                    "--duration",
+                    str(duration_s),
+                    "--log",
+                    str(log),
+                    "--config",
+                    str(config),
+                    "--json",
+                ],
+                capture_output=True,
+                text=True,
+                timeout=duration_s + 120,
+                env=env,
+            )
     finally:
-        if hog is not None:
-            hog.kill()
-            hog.wait()
         stalls = witnesses.stop()
         trace_text = trace.stop() if trace is not None else ""
     sched = f"SCHED_FIFO {priority}" if priority else "ordinary    "
@@ -166,10 +158,7 @@ def _floor_lines(
     if os.environ.get("FLOWRIG_BENCH_FLOOR", "1") == "0":
         return ["host floor: not measured (FLOWRIG_BENCH_FLOOR=0)"]
     seconds = float(os.environ.get("FLOWRIG_BENCH_FLOOR_S", str(min(duration_s, 60.0))))
-    rig_p99 = None
-    if not isinstance(ticks, str):
-        read, written, lat = ticks
-        rig_p99 = _pct(((read - written) * 1e-3 + lat).tolist(), 0.99)
+    rig_p99 = None if isinstance(ticks, str) else _pct(_written_to_command(ticks), 0.99)
     lines = []
     for work in (0.0, round(loop_p50_us)):
         try:
@@ -214,14 +203,20 @@ def _written_ticks(
     return a[:, 0], a[:, 1], a[:, 2]
 
 
+def _written_to_command(ticks: tuple[Any, Any, Any]) -> list[float]:
+    """Each tick's latency (us) from the twin's write of its frame to its ESC command."""
+    read, written, lat = ticks
+    total: list[float] = ((read - written) * 1e-3 + lat).tolist()
+    return total
+
+
 def _written_line(ticks: tuple[Any, Any, Any] | str, n_ticks: int, target: float) -> str:
     """The latency from the VN-100 twin's write of each frame to the pty (when the frame was
     wholly on the host's side of the line) to the tick's ESC command: the loop's figure plus
     the time the frame took to reach the port and waited there before the loop read it."""
     if isinstance(ticks, str):
         return f"written to the pty -> ESC command: n/a ({ticks})"
-    read, written, lat = ticks
-    total = ((read - written) * 1e-3 + lat).tolist()
+    total = _written_to_command(ticks)
     p99 = _pct(total, 0.99)
     return (
         f"written to the pty -> ESC command ({len(total)} of {n_ticks} ticks):"

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import statistics
+import subprocess
+import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 
@@ -54,3 +57,22 @@ def machine_reference_s() -> float:
         exec(code, {})  # a fixed loop, timed
         best = min(best, time.perf_counter() - t)
     return best * 10 / 3
+
+
+def quantile(xs: Sequence[float], q: float) -> float:
+    """The ``q`` quantile of ``xs`` as the latency figures take it: the lower of the two
+    values around it (sorted index ``int(q * (n - 1))``), NaN for none."""
+    s = sorted(xs)
+    return s[min(len(s) - 1, int(q * (len(s) - 1)))] if s else float("nan")
+
+
+@contextlib.contextmanager
+def cpu_hog(on: bool = True) -> Iterator[None]:
+    """One CPU-bound Python process beside the code inside (none unless ``on``)."""
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if on else None
+    try:
+        yield
+    finally:
+        if hog is not None:
+            hog.kill()
+            hog.wait()

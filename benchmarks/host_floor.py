@@ -32,6 +32,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from benchmarks.common import cpu_hog
+from benchmarks.common import quantile as _pct
+
 SOURCE = Path(__file__).with_name("host_floor.c")
 RATE_HZ = 800.0
 SLCAN_COMMAND_BYTES = 27
@@ -124,28 +127,14 @@ def run_floor(
         exe = build(Path(tmp))
         out = Path(tmp) / "stamps.bin"
         args = [exe, seconds, rate_hz, priority, frame_bytes, command_bytes, work_us, out]
-        hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
-        try:
+        with cpu_hog(busy):
             p = subprocess.run(
                 [str(a) for a in args], capture_output=True, text=True, timeout=seconds + 60
             )
-        finally:
-            if hog is not None:
-                hog.kill()
-                hog.wait()
         if p.returncode != 0:
             raise FloorUnavailable(p.stderr.strip() or f"host_floor exited {p.returncode}")
         stamps = np.fromfile(out, dtype=np.int64)
     return stamps_to_floor(stamps, seconds=seconds, priority=priority, work_us=work_us, busy=busy)
-
-
-def _pct(xs: Any, q: float) -> float:
-    """The quantile as the latency benchmark takes it (the lower of the two values around
-    it), so that the floor and the rig's figures compare like with like."""
-    import numpy as np
-
-    s = np.sort(xs)
-    return float(s[min(len(s) - 1, int(q * (len(s) - 1)))]) if len(s) else float("nan")
 
 
 def floor_line(f: Floor, rig_written_p99_us: float | None = None) -> str:
