@@ -15,6 +15,7 @@ No I/O is timed: the bytes and frames are prepared in memory. Run
 
 from __future__ import annotations
 
+import asyncio
 import functools
 from itertools import cycle
 
@@ -107,6 +108,36 @@ def bench_can() -> list[str]:
         time_call(
             "RawCommand thrust (N) -> [can.Message]", lambda: escs.encode_command(thrust), n=20000
         ).line(),
+        *bench_command_write(),
+    ]
+
+
+def bench_command_write() -> list[str]:
+    """The loop's command, thrust to the SLCAN write (to /dev/null, so only our work is
+    timed): the driver's per-tick path (an identifier and 8 bytes, no can.Message) against
+    the frames of ``encode_command`` through ``SharedCanBus.send``, its path before."""
+    escs = DroneCanEscs(
+        "escs", ManualClock(0), DroneCanEscs.Config(interface="slcan", channel="/dev/null")
+    )
+    asyncio.run(escs.open())
+    try:
+        bus = escs.bus
+        assert bus is not None
+        thrust = (1.1, 1.2, 1.3, 1.4)
+        escs.command(thrust)  # the first one also sends the NodeStatus
+        old = time_call(
+            "command, [can.Message] -> SLCAN write",
+            lambda: bus.send(escs.encode_command(thrust)),
+            n=20000,
+        )
+        new = time_call("command, (id, data) -> SLCAN write", lambda: escs.command(thrust), n=20000)
+        assert escs.send_failures == 0
+    finally:
+        asyncio.run(escs.close())
+    return [
+        old.line(),
+        new.line(),
+        f"{'  = the per-tick path, speed-up':<44} {old.median_us / new.median_us:9.2f}x",
     ]
 
 

@@ -9,6 +9,7 @@ async context manager; ``close()`` is safe to call twice.
 from __future__ import annotations
 
 import abc
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -17,6 +18,8 @@ from typing import ClassVar, Protocol, Self
 
 from drivers.errors import DriverIOError
 from drivers.samples import EscTelemetry, ImuSample, ProbeSample
+
+_INF = math.inf
 
 
 class Clock(Protocol):
@@ -283,7 +286,7 @@ class EscBank(Device):
         if not self._open:
             raise DriverIOError(f"{self.name}: command to an ESC bank that is not open")
         for t in thrust_N:
-            if not (t == t) or t in (float("inf"), float("-inf")):
+            if not -_INF < t < _INF:  # NaN compares false too
                 raise ValueError(f"{self.name}: non-finite thrust command {thrust_N}")
         self._command_internal(thrust_N)
         self._last_cmd = thrust_N

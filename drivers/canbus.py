@@ -38,7 +38,7 @@ import threading
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Final
+from typing import Any, ClassVar, Final, NamedTuple
 
 import can
 
@@ -183,13 +183,23 @@ class Subscription:
         return out
 
 
+class TxFrame(NamedTuple):
+    """A data frame with a 29-bit identifier sent by :meth:`SharedCanBus.send_frame`, as the
+    raw-frame tap sees it: the fields of a ``can.Message`` it reads, without building one."""
+
+    arbitration_id: int
+    data: bytes
+    is_extended_id: bool = True
+    is_error_frame: bool = False
+
+
 class SharedCanBus:
     """A python-can bus shared by several drivers; see the module docstring.
 
     Obtain one from :meth:`CanBusPool.acquire`; do not construct it directly.
     """
 
-    tap: Callable[[str, can.Message], None] | None = None
+    tap: Callable[[str, can.Message | TxFrame], None] | None = None
     """Called with ("rx" | "tx", frame) for every frame (raw-frame logging); None: off."""
 
     between_frames: Callable[[], object] | None = None
@@ -213,6 +223,7 @@ class SharedCanBus:
         self._catch_all: list[Subscription] = []
         self._closed = False
         self._polling = False
+        self._send_data: Callable[[int, bytes], None] | None = getattr(bus, "send_data", None)
 
     @property
     def name(self) -> str:
@@ -321,6 +332,28 @@ class SharedCanBus:
             self.stats.frames_tx += 1
             if self.tap is not None:
                 self.tap("tx", f)
+
+    def send_frame(self, can_id: int, data: bytes) -> None:
+        """Send one data frame with a 29-bit identifier, without blocking: the control loop's
+        command, one a tick, before the rest of the tick's work. An interface with a
+        ``send_data(can_id, data)`` (:class:`drivers.slcan_host.FastSlcanBus`) writes it
+        without a ``can.Message``; others are sent one. Errors as :meth:`send`."""
+        if self._closed:
+            raise DriverIOError(f"CAN bus {self.name} is closed")
+        try:
+            if self._send_data is not None:
+                self._send_data(can_id, data)
+            else:
+                self.bus.send(
+                    can.Message(arbitration_id=can_id, is_extended_id=True, data=data), timeout=0
+                )
+        except (can.CanError, OSError, ValueError) as err:
+            self.stats.send_errors += 1
+            self.stats.last_error = f"send failed: {err}"
+            raise DriverIOError(f"CAN bus {self.name}: send failed: {err}") from err
+        self.stats.frames_tx += 1
+        if self.tap is not None:
+            self.tap("tx", TxFrame(can_id, data))
 
     def _shutdown(self) -> None:
         self._closed = True

@@ -10,6 +10,7 @@ the bitrate (``S0``..``S8``) and opens the channel (``O``), as python-can's inte
 
 from __future__ import annotations
 
+import binascii
 import contextlib
 import os
 import select
@@ -34,6 +35,7 @@ _BITRATES = {
     1_000_000: "S8",
 }
 _MAX_LINE = 64
+_EXT_ID_MAX = 0x1FFFFFFF
 
 
 class FastSlcanBus(can.BusABC):
@@ -124,6 +126,25 @@ class FastSlcanBus(can.BusABC):
             self._write(format_slcan_frame(msg))
         except ValueError as err:
             raise can.CanOperationError(str(err)) from err
+
+    def send_data(self, can_id: int, data: bytes) -> None:
+        """One data frame with a 29-bit identifier, as its T line (the line
+        :meth:`send` writes for the same ``can.Message``), without building the message:
+        :meth:`drivers.canbus.SharedCanBus.send_frame`'s path. Raises
+        ``can.CanOperationError`` for an identifier or a length SLCAN cannot carry, ``OSError``
+        as :meth:`send`."""
+        n = len(data)
+        if not (0 <= can_id <= _EXT_ID_MAX and n <= 8):
+            raise can.CanOperationError(
+                f"SLCAN cannot send identifier 0x{can_id:X} with {n} data bytes"
+            )
+        line = b"T%08X%d%s\r" % (can_id, n, binascii.hexlify(data).upper())
+        try:
+            sent = os.write(self._fd, line)
+        except BlockingIOError:
+            sent = 0
+        if sent < len(line):
+            self._write(line[sent:])
 
     def shutdown(self) -> None:
         super().shutdown()

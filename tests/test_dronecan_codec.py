@@ -26,6 +26,8 @@ from drivers.dronecan import (
     encode,
     encode_reference,
     message_type,
+    raw_command_can_id,
+    raw_command_data,
     transfer_crc,
 )
 
@@ -176,6 +178,57 @@ def test_raw_command_fast_encode_is_bit_exact(
     assert decoded.msg == msg
     assert (decoded.source_node, decoded.transfer_id, decoded.priority) == (node, tid % 32, prio)
     assert decode_transfer_reference(fast).msg == msg
+
+
+@SETTINGS
+@given(
+    cmd=st.tuples(*[st.integers(-8192, 8191)] * 4),
+    node=node_ids,
+    tid=transfer_ids,
+    prio=priorities,
+)
+def test_the_loops_raw_command_frame_is_the_encoders(
+    cmd: tuple[int, int, int, int], node: int, tid: int, prio: int
+) -> None:
+    """The ESC driver's per-tick path (identifier and data, no can.Message) gives the frame
+    encode gives, and the library's."""
+    ((can_id, extended, data),) = frame_tuples(encode_reference(RawCommand(cmd), node, tid, prio))
+    assert extended
+    assert raw_command_can_id(node, prio) == can_id
+    assert raw_command_data(cmd, tid) == data
+
+
+class _Index:  # anything with __index__, like numpy.int16
+    def __index__(self) -> int:
+        return 100
+
+
+@pytest.mark.parametrize(
+    ("cmd", "tid", "exc", "match"),
+    [
+        ((0, 0, 8192, 0), 0, ValueError, r"RawCommand\.cmd\[2\]"),
+        ((-8193, 0, 0, 0), 0, ValueError, r"RawCommand\.cmd\[0\]"),
+        ((0, True, 0, 0), 0, TypeError, r"RawCommand\.cmd\[1\]"),
+        ((0, 0, 0, 1.0), 0, TypeError, r"RawCommand\.cmd\[3\]"),
+        ((0, 0, 0), 0, ValueError, "4 entries, got 3"),
+        ((0, 0, 0, 0, 0), 0, ValueError, "4 entries, got 5"),
+        ((0, 0, 0, 0), -1, ValueError, "transfer_id"),
+    ],
+)
+def test_the_loops_raw_command_frame_refuses_what_encode_refuses(
+    cmd: tuple[object, ...], tid: int, exc: type[Exception], match: str
+) -> None:
+    with pytest.raises(exc, match=match):
+        raw_command_data(cmd, tid)  # type: ignore[arg-type]
+
+
+def test_the_loops_raw_command_frame_takes_int_likes_and_wraps_the_transfer_id() -> None:
+    (f,) = encode(RawCommand((_Index(), 1, 2, 3)), 10, 32 + 5)
+    assert raw_command_data((_Index(), 1, 2, 3), 32 + 5) == bytes(f.data)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="source_node"):
+        raw_command_can_id(0, 8)
+    with pytest.raises(ValueError, match="priority"):
+        raw_command_can_id(10, 32)
 
 
 @SETTINGS

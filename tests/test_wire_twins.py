@@ -7,6 +7,7 @@ import asyncio
 import math
 import os
 import queue
+import select
 import subprocess
 import sys
 import threading
@@ -26,10 +27,14 @@ from control.probes import ProbeModel
 from drivers.base import ManualClock
 from drivers.canbus import CanBusPool, CanConfig
 from drivers.dronecan.codec import (
+    PRIORITY_HIGH,
     EscStatus,
     NodeStatus,
     RawAirData,
+    RawCommand,
     decode_transfer_reference,
+    encode,
+    raw_command_data,
 )
 from drivers.dronecan.drivers import DroneCanEscs, DroneCanProbes, ThrustCurve
 from drivers.dronecan.twins import (
@@ -578,6 +583,89 @@ async def test_probes_and_escs_share_one_bus() -> None:
         assert len(pool) == 0
     finally:
         await probes.close()
+        await escs.close()
+        peer.shutdown()
+
+
+async def test_the_escs_command_goes_out_as_encode_gives_it_without_a_message() -> None:
+    """The per-tick path (SharedCanBus.send_frame; FastSlcanBus.send_data on SLCAN) puts on
+    the wire what encode() gives for the RawCommand, on an SLCAN port byte for byte, and the
+    raw-frame tap sees the frame."""
+    import tty
+
+    from drivers.canbus import TxFrame
+    from drivers.slcan import format_slcan_frame
+
+    master, slave = os.openpty()
+    tty.setraw(master)
+    pool = CanBusPool()
+    cfg = DroneCanEscs.Config(interface="slcan", channel=os.ttyname(slave))
+    escs = DroneCanEscs("escs", ManualClock(0), cfg, pool=pool)
+    seen: list[tuple[str, Any]] = []
+
+    def wire() -> bytes:
+        got = b""
+        while select.select([master], [], [], 0.2)[0]:
+            got += os.read(master, 4096)
+        return got
+
+    try:
+        await escs.open()
+        assert wire().startswith(b"C\r")  # the adapter's set-up: close, bit rate, open
+        assert escs.bus is not None
+        escs.bus.tap = lambda direction, f: seen.append((direction, f))
+        expected = b""
+        for k, thrust in enumerate([(0.1, 0.2, 0.3, 0.4), (0.0, 2.6, 9.0, 1.3)] * 20):
+            escs.command(thrust)
+            cmd = escs.last_raw_command
+            assert cmd == tuple(cfg.curve.command(t) for t in thrust)
+            (f,) = encode(RawCommand(cmd), cfg.local_node_id, k, PRIORITY_HIGH)
+            expected += format_slcan_frame(f)
+            ours = [fr for d, fr in seen if d == "tx" and isinstance(fr, TxFrame)]
+            assert len(ours) == k + 1  # the command's; NodeStatus goes as a can.Message
+            assert (ours[-1].arbitration_id, ours[-1].data) == (f.arbitration_id, bytes(f.data))
+        got = wire()
+        # NodeStatus goes out from the first command on (once a second of the ESC clock)
+        status = [
+            ln + b"\r" for ln in got.split(b"\r") if ln and (int(ln[1:9], 16) >> 8) & 0xFFFF == 341
+        ]
+        assert len(status) == 1
+        assert got.replace(status[0], b"") == expected
+        assert escs.bus.stats.frames_tx == 41 and escs.send_failures == 0
+    finally:
+        await escs.close()
+        os.close(master)
+        os.close(slave)
+
+
+async def test_a_command_frame_the_interface_refuses_is_counted_not_raised() -> None:
+    channel = f"test-refuse-{uuid.uuid4().hex[:8]}"
+    escs = DroneCanEscs(
+        "escs",
+        ManualClock(0),
+        DroneCanEscs.Config(interface="virtual", channel=channel),
+        pool=CanBusPool(),
+    )
+    peer = can.Bus(interface="virtual", channel=channel)
+    try:
+        await escs.open()
+        bus = escs.bus
+        assert bus is not None
+        escs.command((0.5, 0.5, 0.5, 0.5))
+        f = peer.recv(1.0)
+        assert f is not None and bytes(f.data) == raw_command_data(escs.last_raw_command, 0)
+
+        def refuse(msg: can.Message, timeout: float | None = None) -> None:
+            raise can.CanOperationError("transmit buffer full")
+
+        bus.bus.send = refuse  # type: ignore[method-assign]
+        escs.command((0.5, 0.5, 0.5, 0.5))  # the loop goes on; the failure is counted
+        assert escs.send_failures >= 1 and bus.stats.send_errors >= 1
+        assert "transmit buffer full" in bus.stats.last_error
+        bus._shutdown()
+        with pytest.raises(DriverIOError, match="is closed"):
+            bus.send_frame(0x123, b"\x00")
+    finally:
         await escs.close()
         peer.shutdown()
 

@@ -24,6 +24,8 @@ from drivers.dronecan.codec import (
     encode,
     encode_reference,
     message_type,
+    raw_command_can_id,
+    raw_command_data,
     transfer_crc,
 )
 
@@ -47,5 +49,7 @@ __all__ = [
     "encode",
     "encode_reference",
     "message_type",
+    "raw_command_can_id",
+    "raw_command_data",
     "transfer_crc",
 ]

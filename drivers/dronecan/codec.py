@@ -82,6 +82,8 @@ __all__ = [
     "encode",
     "encode_reference",
     "message_type",
+    "raw_command_can_id",
+    "raw_command_data",
     "transfer_crc",
 ]
 
@@ -693,6 +695,49 @@ def encode(
             tid,
         )
     return encode_reference(msg, source_node, tid, priority)
+
+
+def raw_command_can_id(source_node: int, priority: int = PRIORITY_MEDIUM) -> int:
+    """The 29-bit identifier of a RawCommand from ``source_node`` (1..127) at ``priority``
+    (0..31): what :func:`encode` gives each of its frames. Raises ``ValueError`` as it."""
+    _check_header(source_node, 0, priority)
+    return _message_can_id(priority, RawCommand.DATA_TYPE_ID, source_node)
+
+
+def raw_command_data(cmd: tuple[int, int, int, int], transfer_id: int) -> bytes:
+    """The 8 data bytes of the one frame of a four-entry RawCommand: the 7 payload bytes and
+    the tail byte, as :func:`encode` gives them for ``RawCommand(cmd)`` (transfer_id any
+    non-negative int, sent mod 32). The control loop's path, one a tick before the command is
+    written: no ``can.Message``, no per-entry loop; the identifier is
+    :func:`raw_command_can_id`'s. Raises ``ValueError`` / ``TypeError`` for entries outside
+    -8192..8191 or not ints, and for a transfer id < 0."""
+    if len(cmd) != 4:
+        raise ValueError(f"raw_command_data takes 4 entries, got {len(cmd)}")
+    a, b, c, d = cmd
+    if not (
+        type(a) is int
+        and type(b) is int
+        and type(c) is int
+        and type(d) is int
+        and -8192 <= a <= 8191
+        and -8192 <= b <= 8191
+        and -8192 <= c <= 8191
+        and -8192 <= d <= 8191
+    ):
+        a, b, c, d = _check_cmd(cmd)  # raises, naming the entry (or accepts an int-like)
+    if transfer_id < 0:
+        raise ValueError(f"transfer_id must be >= 0, got {transfer_id}")
+    # _pack_raw_command's accumulator, unrolled: each int14 as its low byte, then its top 6
+    # bits; 4 x 14 bits fill the 7 payload bytes exactly, and the tail byte follows.
+    a &= 0x3FFF
+    b &= 0x3FFF
+    c &= 0x3FFF
+    d &= 0x3FFF
+    acc = ((a & 0xFF) << 6) | (a >> 8)
+    acc = (acc << 14) | ((b & 0xFF) << 6) | (b >> 8)
+    acc = (acc << 14) | ((c & 0xFF) << 6) | (c >> 8)
+    acc = (acc << 14) | ((d & 0xFF) << 6) | (d >> 8)
+    return ((acc << 8) | _SOT | _EOT | (transfer_id & _TID_MASK)).to_bytes(8, "big")
 
 
 # --------------------------------------------------------------------------------------------

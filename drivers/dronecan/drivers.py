@@ -47,6 +47,8 @@ from drivers.dronecan.codec import (
     RawAirData,
     RawCommand,
     encode,
+    raw_command_can_id,
+    raw_command_data,
 )
 from drivers.errors import DriverIOError, DriverUnavailable
 from drivers.registry import DeviceContext
@@ -538,6 +540,7 @@ class DroneCanEscs(EscBank):
             round(config.node_timeout_s * 1e9),
         )
         self._tid = 0
+        self._command_id = raw_command_can_id(config.local_node_id, PRIORITY_HIGH)
         self._status_tid = 0
         self._opened_ns = 0
         self._next_status_ns = 0
@@ -599,9 +602,15 @@ class DroneCanEscs(EscBank):
         bus = self._link.bus
         if bus is None:
             raise DriverIOError(f"{self.name}: command while not open")
-        frames = self.encode_command(thrust_N)
+        # encode_command's frame, built and written without a can.Message (one a tick, before
+        # the rest of the tick: python -m benchmarks drivers times both)
+        c = self.curve.command
+        cmd = (c(thrust_N[0]), c(thrust_N[1]), c(thrust_N[2]), c(thrust_N[3]))
+        self.last_raw_command = cmd
+        data = raw_command_data(cmd, self._tid)
+        self._tid = (self._tid + 1) & 31
         try:
-            bus.send(frames)
+            bus.send_frame(self._command_id, data)
             self.commands_sent += 1
         except DriverIOError as err:
             # Counted, not raised: the loop must keep running (and keep commanding). A dead
