@@ -68,11 +68,27 @@ def bench_vn() -> list[str]:
         t[0] += 10_000_000
         dec.feed(burst, t[0])
 
-    lines = [time_call("VN-100 frame bytes -> ImuSample (1 per read)", feed_one, n=20000).line()]
+    # The parser's path for the same reads (the whole-frame path off): what a read of one
+    # frame cost before ImuFrameDecoder decoded it without a VnFrame.
+    ref = ImuFrameDecoder()
+    ref.parser.take_whole = lambda data: None  # type: ignore[method-assign]
+
+    def feed_one_parser() -> None:
+        t[0] += 1_250_000
+        ref.feed(next(one), t[0])
+
+    whole = time_call("VN-100 frame bytes -> ImuSample (1 per read)", feed_one, n=20000)
+    parsed = time_call("  the same through the parser (VnFrame)", feed_one_parser, n=20000)
+    lines = [
+        whole.line(),
+        parsed.line(),
+        f"{'  = the whole-frame path, speed-up':<44} {parsed.median_us / whole.median_us:9.2f}x",
+    ]
     b = time_call("VN-100 8 frames per read -> 8 ImuSample", feed_burst, n=5000)
     lines.append(b.line())
     lines.append(f"{'  = per frame':<44} median {b.median_us / 8:9.2f} us")
     assert dec.bad_events == 0 and dec.incomplete == 0
+    assert ref.bad_events == 0 and ref.incomplete == 0
     return lines
 
 

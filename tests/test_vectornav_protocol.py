@@ -514,3 +514,88 @@ def test_ascii_queue_is_bounded() -> None:
 def test_parser_rejects_too_small_buffer() -> None:
     with pytest.raises(VectorNavProtocolError):
         BinaryStreamParser(max_buffer=100)
+
+
+# ----------------------------------------------------------------------------------------------
+# The driver's decoder: one read, one frame, without a VnFrame
+# ----------------------------------------------------------------------------------------------
+
+
+def _flip(frame: bytes, bit: int) -> bytes:
+    i = 4 + bit % (8 * (len(frame) - 4)) // 8  # a bit after the header: the CRC fails
+    return frame[:i] + bytes((frame[i] ^ 1 << bit % 8,)) + frame[i + 1 :]
+
+
+@PROPS
+@given(
+    st.lists(
+        st.tuples(frames_st, garbage_st, st.integers(0, 4), st.integers(0, 10_000)),
+        min_size=1,
+        max_size=10,
+    )
+)
+def test_the_decoders_whole_frame_path_gives_what_the_parser_gives(
+    items: list[tuple[bytes, bytes, int, int]],
+) -> None:
+    """Reads that are one whole frame (the usual case, decoded without a VnFrame), frames with
+    garbage, split frames, frames whose CRC fails and masks without the IMU's fields: the same
+    samples and counters as the parser's path alone."""
+    from drivers.vectornav.driver import ImuFrameDecoder
+
+    reads: list[bytes] = []
+    for frame, garbage, how, n in items:
+        if how == 0:
+            reads += [frame, frame]  # the second one whole, of a mask now seen
+        elif how == 1:
+            reads.append(garbage + frame)
+        elif how == 2:
+            cut = 1 + n % (len(frame) - 1)
+            reads += [frame[:cut], frame[cut:]]
+        elif how == 3:
+            reads += [frame, _flip(frame, n)]
+        else:
+            reads += [garbage, frame]
+    fast, slow = ImuFrameDecoder(), ImuFrameDecoder()
+    slow.parser.take_whole = lambda data: None  # type: ignore[method-assign]
+    whole = [0]
+    take = fast.parser.take_whole
+
+    def counted(data: bytes | bytearray) -> object:
+        got = take(data)
+        whole[0] += got is not None
+        return got
+
+    fast.parser.take_whole = counted  # type: ignore[method-assign,assignment]
+    for k, data in enumerate(reads):
+        t = 1_000_000 * k - 5_000_000 * (k % 3)  # host time stamps that run backwards too
+        assert fast.feed(data, t) == slow.feed(data, t), k
+    for a in ("seq", "last_t_ns", "bad_events", "incomplete"):
+        assert getattr(fast, a) == getattr(slow, a), a
+    assert fast.parser.stats == slow.parser.stats
+    assert fast.parser.buffered == slow.parser.buffered
+    if any(how == 0 for _, _, how, _ in items):
+        assert whole[0] > 0  # the path under test ran
+
+
+def test_the_usual_frame_read_whole_is_one_sample_without_the_parser() -> None:
+    from drivers.vectornav.driver import ImuFrameDecoder
+
+    values = {
+        "time_startup_ns": 123_456_789,
+        "quaternion_xyzw": (0.0, 0.0, 0.5, 0.875),  # float32-exact, as every value here
+        "angular_rate_rad_s": (0.25, -0.5, 1.0),
+        "accel_m_s2": (0.0, 0.5, -9.75),
+        "imu_accel_m_s2": (0.0, 0.5, -9.5),
+        "imu_gyro_rad_s": (0.25, -0.5, 1.0),
+    }
+    frame = encode_common(values, MASK_USUAL)  # type: ignore[arg-type]
+    dec = ImuFrameDecoder()
+    dec.feed(frame, 10)  # the first frame of the mask
+    assert dec.parser.take_whole(frame) is not None and dec.parser.stats.frames == 2
+    (s,) = dec.feed(frame, 5)  # a host clock behind the last sample's: held at it
+    assert (s.t_ns, s.seq, s.device_time_ns) == (10, 2, 123_456_789)
+    assert (s.quaternion_xyzw, s.omega_B_rad_s, s.accel_B_m_s2) == tuple(
+        values[k] for k in ("quaternion_xyzw", "angular_rate_rad_s", "accel_m_s2")
+    )
+    assert dec.parser.take_whole(frame[:-1]) is None  # not whole: the parser's
+    assert dec.parser.take_whole(_flip(frame, 3)) is None and dec.parser.stats.frames == 3

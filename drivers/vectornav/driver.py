@@ -150,6 +150,23 @@ class ImuFrameDecoder:
 
     def feed(self, data: bytes, t_ns: int) -> list[ImuSample]:
         parser = self.parser
+        whole = parser.take_whole(data)
+        if whole is not None:  # one read, one frame: the usual case, without a VnFrame
+            (it, iq, iw, ia), v = whole
+            if iq < 0 or iw < 0 or ia < 0:
+                self.incomplete += 1
+                return []
+            t = t_ns if t_ns >= self.last_t_ns else self.last_t_ns
+            self.last_t_ns = t
+            seq = self.seq = self.seq + 1
+            s = _new(ImuSample)
+            _set_t(s, t)
+            _set_seq(s, seq)
+            _set_dev(s, -1 if it < 0 else v[it])
+            _set_q(s, v[iq : iq + 4])
+            _set_w(s, v[iw : iw + 3])
+            _set_a(s, v[ia : ia + 3])
+            return [s]
         frames = parser.feed(data)
         st = parser.stats
         if st.resyncs != self._seen_resyncs or st.crc_failures != self._seen_crc:

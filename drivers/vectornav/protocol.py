@@ -321,6 +321,9 @@ class _Layout:
     parts: tuple[tuple[str, int], ...]
     # (unpacked payload values, raw frame) -> VnFrame
     build: Callable[[tuple[Any, ...], bytes], VnFrame]
+    # where TimeStartup, Quaternion, AngularRate and Accel start in the unpacked values
+    # (-1: not in the mask), for BinaryStreamParser.take_whole's callers
+    imu_at: tuple[int, int, int, int]
 
 
 def _compile_builder(mask: int, slots: Sequence[tuple[int, int, int]]) -> Callable[..., VnFrame]:
@@ -368,7 +371,16 @@ def _build_layout(mask: int) -> _Layout:
                 parts.append((attr, count))
                 vi += max(count, 1)
     payload = struct.Struct(fmt)
-    return _Layout(mask, payload, 4 + payload.size + 2, tuple(parts), _compile_builder(mask, slots))
+    start = {_FRAME_ATTRS[idx]: vi for idx, vi, _ in slots}
+    imu_at = (
+        start.get("time_startup_ns", -1),
+        start.get("quaternion_xyzw", -1),
+        start.get("angular_rate_rad_s", -1),
+        start.get("accel_m_s2", -1),
+    )
+    return _Layout(
+        mask, payload, 4 + payload.size + 2, tuple(parts), _compile_builder(mask, slots), imu_at
+    )
 
 
 _LAYOUTS: dict[int, _Layout] = {}
@@ -585,6 +597,23 @@ class BinaryStreamParser:
         self._buf.clear()
         self._lines.clear()
         self._skipping = False
+
+    def take_whole(
+        self, data: bytes | bytearray
+    ) -> tuple[tuple[int, int, int, int], tuple[Any, ...]] | None:
+        """The usual read, without a VnFrame: with nothing buffered, ``data`` exactly one valid
+        Common frame of a mask seen before. Returns where TimeStartup, Quaternion, AngularRate
+        and Accel start in its unpacked payload (-1: not in the mask) and the payload, counted
+        as :meth:`feed` counts a frame. Otherwise None, nothing consumed or counted: then
+        :meth:`feed` the bytes."""
+        if self._buf or len(data) < 6 or data[0] != SYNC_BYTE or data[1] != GROUP_COMMON:
+            return None
+        lay = _LAYOUTS.get(data[2] | data[3] << 8)
+        if lay is None or lay.frame_len != len(data) or binascii.crc_hqx(data[1:], 0) != 0:
+            return None
+        self.stats.frames += 1
+        self._skipping = False
+        return lay.imu_at, lay.payload.unpack_from(data, 4)
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[VnFrame]:
         """Add received bytes; return the Common frames they complete, oldest first."""
