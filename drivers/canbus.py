@@ -326,9 +326,7 @@ class SharedCanBus:
             try:
                 send(f, timeout=0)
             except (can.CanError, OSError, ValueError) as err:
-                self.stats.send_errors += 1
-                self.stats.last_error = f"send failed: {err}"
-                raise DriverIOError(f"CAN bus {self.name}: send failed: {err}") from err
+                raise self._send_failed(err) from err
             self.stats.frames_tx += 1
             if self.tap is not None:
                 self.tap("tx", f)
@@ -348,12 +346,16 @@ class SharedCanBus:
                     can.Message(arbitration_id=can_id, is_extended_id=True, data=data), timeout=0
                 )
         except (can.CanError, OSError, ValueError) as err:
-            self.stats.send_errors += 1
-            self.stats.last_error = f"send failed: {err}"
-            raise DriverIOError(f"CAN bus {self.name}: send failed: {err}") from err
+            raise self._send_failed(err) from err
         self.stats.frames_tx += 1
         if self.tap is not None:
             self.tap("tx", TxFrame(can_id, data))
+
+    def _send_failed(self, err: BaseException) -> DriverIOError:
+        """Count a frame the interface refused; the error for the caller to raise."""
+        self.stats.send_errors += 1
+        self.stats.last_error = f"send failed: {err}"
+        return DriverIOError(f"CAN bus {self.name}: send failed: {err}")
 
     def _shutdown(self) -> None:
         self._closed = True
