@@ -638,6 +638,20 @@ async def test_the_escs_command_goes_out_as_encode_gives_it_without_a_message() 
         os.close(slave)
 
 
+def test_slcan_send_data_refuses_what_slcan_cannot_carry() -> None:
+    from drivers.slcan_host import FastSlcanBus
+
+    bus = FastSlcanBus("/dev/null")
+    try:
+        bus.send_data(0x1FFFFFFF, bytes(8))  # the largest identifier, a full frame
+        with pytest.raises(can.CanOperationError, match="identifier 0x20000000 with 0 data"):
+            bus.send_data(0x20000000, b"")
+        with pytest.raises(can.CanOperationError, match="with 9 data bytes"):
+            bus.send_data(0x123, bytes(9))
+    finally:
+        bus.shutdown()
+
+
 async def test_a_command_frame_the_interface_refuses_is_counted_not_raised() -> None:
     channel = f"test-refuse-{uuid.uuid4().hex[:8]}"
     escs = DroneCanEscs(
