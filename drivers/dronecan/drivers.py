@@ -578,46 +578,44 @@ class DroneCanEscs(EscBank):
 
     def encode_command(self, thrust_N: tuple[float, float, float, float]) -> list[Any]:
         """The CAN frames of the RawCommand for these thrusts (N); advances the transfer id."""
-        c = self.curve.command
-        return self._encode_raw((c(thrust_N[0]), c(thrust_N[1]), c(thrust_N[2]), c(thrust_N[3])))
+        cmd = self._raw(thrust_N)
+        return encode(RawCommand(cmd), self.config.local_node_id, self._next(cmd), PRIORITY_HIGH)
 
-    def _encode_raw(self, cmd: tuple[int, int, int, int]) -> list[Any]:
+    def _raw(self, thrust_N: tuple[float, float, float, float]) -> tuple[int, int, int, int]:
+        c = self.curve.command
+        return (c(thrust_N[0]), c(thrust_N[1]), c(thrust_N[2]), c(thrust_N[3]))
+
+    def _next(self, cmd: tuple[int, int, int, int]) -> int:
+        """Note ``cmd`` as the last command sent; the transfer id to send it with."""
         self.last_raw_command = cmd
-        frames = encode(RawCommand(cmd), self.config.local_node_id, self._tid, PRIORITY_HIGH)
-        self._tid = (self._tid + 1) & 31
-        return frames
+        tid = self._tid
+        self._tid = (tid + 1) & 31
+        return tid
+
+    def _send(self, bus: SharedCanBus, cmd: tuple[int, int, int, int]) -> None:
+        """Send ``cmd`` as encode_command's frame, built and written without a can.Message
+        (one a tick, before the rest of the tick: python -m benchmarks drivers times both).
+        A failure is counted, not raised: the loop must keep running (and keep commanding).
+        A dead bus also silences the ESC telemetry, which the supervisor's watchdog acts on;
+        the ESCs themselves stop on their own command timeout."""
+        try:
+            bus.send_frame(self._command_id, raw_command_data(cmd, self._next(cmd)))
+            self.commands_sent += 1
+        except DriverIOError as err:
+            self.send_failures += 1
+            self._note_bad(1, f"RawCommand not sent: {err}")
 
     def _send_command(self, cmd: tuple[int, int, int, int]) -> None:
         """Send raw commands, counting (not raising) a failure; used on close."""
         bus = self._link.bus
-        if bus is None:
-            return
-        try:
-            bus.send(self._encode_raw(cmd))
-        except DriverIOError as err:
-            self.send_failures += 1
-            self._note_bad(1, f"RawCommand not sent: {err}")
+        if bus is not None:
+            self._send(bus, cmd)
 
     def _command_internal(self, thrust_N: tuple[float, float, float, float]) -> None:
         bus = self._link.bus
         if bus is None:
             raise DriverIOError(f"{self.name}: command while not open")
-        # encode_command's frame, built and written without a can.Message (one a tick, before
-        # the rest of the tick: python -m benchmarks drivers times both)
-        c = self.curve.command
-        cmd = (c(thrust_N[0]), c(thrust_N[1]), c(thrust_N[2]), c(thrust_N[3]))
-        self.last_raw_command = cmd
-        data = raw_command_data(cmd, self._tid)
-        self._tid = (self._tid + 1) & 31
-        try:
-            bus.send_frame(self._command_id, data)
-            self.commands_sent += 1
-        except DriverIOError as err:
-            # Counted, not raised: the loop must keep running (and keep commanding). A dead
-            # bus also silences the ESC telemetry, which the supervisor's watchdog acts on;
-            # the ESCs themselves stop on their own command timeout.
-            self.send_failures += 1
-            self._note_bad(1, f"RawCommand not sent: {err}")
+        self._send(bus, self._raw(thrust_N))
         now = self.clock.now_ns()
         if now >= self._next_status_ns:
             self._publish_node_status(bus, now)

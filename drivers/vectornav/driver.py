@@ -158,15 +158,9 @@ class ImuFrameDecoder:
                 return []
             t = t_ns if t_ns >= self.last_t_ns else self.last_t_ns
             self.last_t_ns = t
-            seq = self.seq = self.seq + 1
-            s = _new(ImuSample)
-            _set_t(s, t)
-            _set_seq(s, seq)
-            _set_dev(s, -1 if it < 0 else v[it])
-            _set_q(s, v[iq : iq + 4])
-            _set_w(s, v[iw : iw + 3])
-            _set_a(s, v[ia : ia + 3])
-            return [s]
+            self.seq += 1
+            dev = -1 if it < 0 else v[it]
+            return [_sample(t, self.seq, dev, v[iq : iq + 4], v[iw : iw + 3], v[ia : ia + 3])]
         frames = parser.feed(data)
         st = parser.stats
         if st.resyncs != self._seen_resyncs or st.crc_failures != self._seen_crc:
@@ -197,19 +191,23 @@ class ImuFrameDecoder:
                 t = prev_t
             prev_t = t
             seq += 1
-            # ImuSample is frozen: its generated __init__ costs one object.__setattr__ per
-            # field; setting the slots directly halves the cost of this per-frame path.
-            s = _new(ImuSample)
-            _set_t(s, t)
-            _set_seq(s, seq)
-            _set_dev(s, -1 if t_dev is None else t_dev)
-            _set_q(s, q)
-            _set_w(s, w)
-            _set_a(s, a)
-            out.append(s)
+            out.append(_sample(t, seq, -1 if t_dev is None else t_dev, q, w, a))
         self.seq = seq
         self.last_t_ns = prev_t
         return out
+
+
+def _sample(t_ns: int, seq: int, device_time_ns: int, q: Any, w: Any, a: Any) -> ImuSample:
+    # ImuSample is frozen: its generated __init__ costs one object.__setattr__ per field;
+    # setting the slots directly halves the cost of this per-frame path.
+    s = _new(ImuSample)
+    _set_t(s, t_ns)
+    _set_seq(s, seq)
+    _set_dev(s, device_time_ns)
+    _set_q(s, q)
+    _set_w(s, w)
+    _set_a(s, a)
+    return s
 
 
 def _unavailable(name: str, port: str, err: BaseException) -> DriverUnavailable:
