@@ -36,6 +36,7 @@ from control.so3 import FloatArray
 
 Status = Literal["ok", "degraded", "unavailable"]
 Cov6 = tuple[float, float, float, float, float, float]
+_Mat9 = tuple[float, float, float, float, float, float, float, float, float]
 """A symmetric 3x3 covariance as its upper triangle (p00, p01, p02, p11, p12, p22)."""
 
 # Smallest eigenvalue of Σ p_i p_iᵀ (p_i: in-plane part of the inlet direction of each live
@@ -786,6 +787,26 @@ class WindEstimator:
             t_s=t_s,
         )
 
+    def wind_at(self, t_s: float, omega_B_rad_s: Sequence[float] = _ZERO3) -> tuple[Vec3, Status]:
+        """The wind and status that ``update(t_s, (), omega_B_rad_s)`` would return, without
+        changing the filter: the mean predicted to ``t_s`` (to the bit the update's) and no
+        covariance. A real-time tick takes its feed-forward from this before the command, and
+        makes the update (the covariance's half of the prediction, the estimate's record)
+        after it."""
+        w, t_f = self._w, self._t
+        if t_f is not None and t_s > t_f:
+            E = _rotation(
+                float(omega_B_rad_s[0]), float(omega_B_rad_s[1]), float(omega_B_rad_s[2]), t_s - t_f
+            )
+            if E is not None:
+                w0, w1, w2 = w
+                w = (
+                    E[0] * w0 + E[1] * w1 + E[2] * w2,
+                    E[3] * w0 + E[4] * w1 + E[5] * w2,
+                    E[6] * w0 + E[7] * w1 + E[8] * w2,
+                )
+        return w, self._status(t_s)
+
     def _status(self, t_s: float) -> Status:
         horizon = t_s - self._params.max_age_s
         mask = 0
@@ -833,6 +854,36 @@ def _cap(P: Cov6, s2max: float) -> Cov6:
     return (p00, p01, p02, p11, p12, p22)
 
 
+def _rotation(ox: float, oy: float, oz: float, dt: float) -> _Mat9 | None:
+    """E = exp(−hat(Ω) dt) row by row, None when the rotation is below rounding (E = I).
+
+    Rodrigues, as in so3.expm, in plain floats (an array costs more than this). The one
+    formula of both :func:`_predict` and :meth:`WindEstimator.wind_at`, so that the two give
+    the same wind to the bit.
+    """
+    tx, ty, tz = -ox * dt, -oy * dt, -oz * dt
+    th2 = tx * tx + ty * ty + tz * tz
+    if not th2 > _MIN_ROTATION_SQ:
+        return None
+    if th2 < 1e-8:
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    bxy, bxz, byz = b * tx * ty, b * tx * tz, b * ty * tz
+    return (
+        1.0 - b * (ty * ty + tz * tz),
+        bxy - a * tz,
+        bxz + a * ty,
+        bxy + a * tz,
+        1.0 - b * (tx * tx + tz * tz),
+        byz - a * tx,
+        bxz - a * ty,
+        byz + a * tx,
+        1.0 - b * (tx * tx + ty * ty),
+    )
+
+
 def _predict(
     w: Vec3, P: Cov6, ox: float, oy: float, oz: float, dt: float, q2: float, s2max: float
 ) -> tuple[Vec3, Cov6]:
@@ -841,22 +892,9 @@ def _predict(
     ``P`` is stored as its upper triangle ``(p00, p01, p02, p11, p12, p22)``.
     """
     p00, p01, p02, p11, p12, p22 = P
-    tx, ty, tz = -ox * dt, -oy * dt, -oz * dt
-    th2 = tx * tx + ty * ty + tz * tz
-    if th2 > _MIN_ROTATION_SQ:
-        # Rodrigues, as in so3.expm (inlined: a function call and an array cost more than this).
-        if th2 < 1e-8:
-            a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
-        else:
-            th = math.sqrt(th2)
-            a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
-        e00 = 1.0 - b * (ty * ty + tz * tz)
-        e11 = 1.0 - b * (tx * tx + tz * tz)
-        e22 = 1.0 - b * (tx * tx + ty * ty)
-        bxy, bxz, byz = b * tx * ty, b * tx * tz, b * ty * tz
-        e01, e10 = bxy - a * tz, bxy + a * tz
-        e02, e20 = bxz + a * ty, bxz - a * ty
-        e12, e21 = byz - a * tx, byz + a * tx
+    E = _rotation(ox, oy, oz, dt)
+    if E is not None:
+        e00, e01, e02, e10, e11, e12, e20, e21, e22 = E
         w0, w1, w2 = w
         w = (
             e00 * w0 + e01 * w1 + e02 * w2,

@@ -483,30 +483,28 @@ class Loop:
         # Wind estimate and the flow-sensing feed-forward (off while probes are degraded).
         # An exception here (a bug, a NaN the math refused) must not leave the motors on the
         # last command: FAILSAFE on this tick, with the error as the reason.
+        # In real time the probes were fused between ticks, and the tick needs only the wind
+        # predicted to its sample: the mean now, the covariance and the estimate's record
+        # after the command (WindEstimator.wind_at gives the update's wind to the bit).
         sup = self.supervisor
+        wind = self.wind
         est = None
         extra_ns = 0
         try:
             if self.fault_hook is not None:
                 extra_ns = self.fault_hook()
-            if self.wind is not None:
-                if polled:
-                    est = self.wind.update(t_s, self._readings(new_probes), w_meas)
-                else:
-                    est = self.wind.update(t_s, (), w_meas)
-                self.last_wind = est
+            if wind is None:
+                wind_B, status = (0.0, 0.0, 0.0), "unavailable"
+            elif polled:
+                est = self.last_wind = wind.update(t_s, self._readings(new_probes), w_meas)
+                wind_B, status = est.wind_B_m_s, est.status
+            else:
+                wind_B, status = wind.wind_at(t_s, w_meas)
+            ff = self.feedforward
             use_ff = (
-                self.params.flow_sensing
-                and self.feedforward is not None
-                and est is not None
-                and est.status == "ok"
-                and not sup.degraded
+                self.params.flow_sensing and ff is not None and status == "ok" and not sup.degraded
             )
-            M_ff = (
-                self.feedforward.moment(est.wind_B_m_s)  # type: ignore[union-attr]
-                if use_ff
-                else (0.0, 0.0, 0.0)
-            )
+            M_ff = ff.moment(wind_B) if use_ff else (0.0, 0.0, 0.0)  # type: ignore[union-attr]
 
             out, new_state = control_step_flat(
                 Rf, (wx, wy, wz), self.setpoint, M_ff, self.model, self.params, self.cstate, self.dt
@@ -549,6 +547,11 @@ class Loop:
         # watchdog sees it on the next tick, 1.25 ms later, against a timeout of 100s of ms.
         new_esc = self._esc_telemetry()
         if not polled:
+            if wind is not None:
+                try:
+                    est = self.last_wind = wind.update(t_s, (), w_meas)
+                except Exception as err:  # as in the tick: the motors stop (next command)
+                    sup.failsafe(t_s, f"wind estimator error: {type(err).__name__}: {err}")
             if est is not None and (self._fused_used or self._fused_rejected):
                 # The tick's estimate counts the samples fused since the last one.
                 est = self.last_wind = replace(

@@ -301,6 +301,43 @@ def test_prediction_alone_rotates_the_wind_exactly() -> None:
     np.testing.assert_allclose(e.wind_B_m_s, R.T @ wind_W, atol=1e-9)
 
 
+@settings(max_examples=60, deadline=None)
+@given(
+    vec,
+    st.lists(st.tuples(vec, st.floats(0.0, 0.02), st.booleans()), min_size=1, max_size=30),
+    st.integers(0, 2**32 - 1),
+)
+def test_wind_at_is_the_next_updates_wind_to_the_bit(
+    wind: Vec, steps: list[tuple[Vec, float, bool]], seed: int
+) -> None:
+    """The real-time tick's feed-forward comes from wind_at before the command and the
+    estimate from update(t, (), Ω) after it: the same wind and status, bit for bit, whatever
+    the rates, step lengths (zero included) and fusions in between, and wind_at changes
+    nothing in the filter."""
+    est = WindEstimator(four_probes())
+    rng = np.random.default_rng(seed)
+    assert est.wind_at(0.5) == ((0.0, 0.0, 0.0), "unavailable")  # before any update
+    t = 0.0
+    for omega, dt, fuse in steps:
+        t += dt
+        if fuse:  # probe samples between ticks, as the real-time runner fuses them
+            est.update(
+                t,
+                [
+                    (i, t, dp_of(p, wind, omega) + rng.normal(0.0, 0.05))
+                    for i, p in enumerate(est.probes)
+                ],
+                omega,
+            )
+        t += dt
+        before = (est.wind_B_m_s, est.covariance.tolist(), est.counts)
+        w_ff, status = est.wind_at(t, omega)
+        assert (est.wind_B_m_s, est.covariance.tolist(), est.counts) == before
+        e = est.update(t, (), omega)
+        assert e.wind_B_m_s == w_ff
+        assert e.status == status
+
+
 def test_rejects_an_outlier() -> None:
     probes = four_probes()
     wind = (-5.0, 1.0, 0.0)

@@ -233,16 +233,23 @@ async def test_in_real_time_the_probes_are_received_after_the_command(direct: bo
 
 
 class _SpyEstimator(WindEstimator):
-    """A wind estimator that notes in ``order`` how many samples each update fuses."""
+    """A wind estimator that notes in ``order`` each prediction of the wind (``wind_at``) and
+    how many samples each update fuses; ``fail`` breaks the updates that fuse samples,
+    ``fail_empty`` those that fuse none."""
 
-    def __init__(self, order: list[str], fail: bool = False) -> None:
+    def __init__(self, order: list[str], fail: bool = False, fail_empty: bool = False) -> None:
         super().__init__(probe_models(RigConfig()), RigConfig().estimator)
         self.order = order
         self.fail = fail
+        self.fail_empty = fail_empty
+
+    def wind_at(self, *args: Any, **kw: Any) -> Any:
+        self.order.append("predict")
+        return super().wind_at(*args, **kw)
 
     def update(self, t_s: float, samples: Any = (), *args: Any, **kw: Any) -> WindEstimate:
         self.order.append(f"fuse {len(samples)}")
-        if samples and self.fail:
+        if self.fail if samples else self.fail_empty:
             raise ArithmeticError("a test's broken filter")
         return super().update(t_s, samples, *args, **kw)
 
@@ -263,19 +270,19 @@ class _Sink:
 async def test_in_real_time_each_probe_sample_is_fused_once_outside_the_tick(
     direct: bool,
 ) -> None:
-    """The tick between an IMU sample and its command only predicts the wind estimate (no
-    sample is fused there); each sample is fused once, as it is received, and logged with the
-    next tick, whose wind message counts it. The last tick's sample, which no tick follows, is
-    logged when the run ends."""
+    """The tick between an IMU sample and its command only predicts the wind (its mean: no
+    sample is fused there, and the covariance's prediction waits for the command); each
+    sample is fused once, as it is received, and logged with the next tick, whose wind message
+    counts it. The last tick's sample, which no tick follows, is logged when the run ends."""
     loop, imu, order = _ordered(direct)
     loop.wind = _SpyEstimator(order)
     loop.sink = sink = _Sink()
     ticks = (await _run_fed(loop, imu, 6)).ticks
     assert ticks >= 2
-    # Each tick: a predict-only update, the command, the poll and the fusion of its sample;
-    # then the stop on the way out.
-    n = 4 * ticks
-    assert order[:n] == ["fuse 0", "command", "poll", "fuse 1"] * ticks
+    # Each tick: the wind predicted, the command, the predict-only update, the poll and the
+    # fusion of its sample; then the stop on the way out.
+    n = 5 * ticks
+    assert order[:n] == ["predict", "command", "fuse 0", "poll", "fuse 1"] * ticks
     assert set(order[n:]) == {"command"}
     probes = [m for t, m in sink.got if t == ProbeMsg.TOPIC]
     winds = [m for t, m in sink.got if t == WindMsg.TOPIC]
@@ -296,6 +303,33 @@ async def test_an_estimator_error_between_ticks_stops_the_motors(direct: bool) -
     ev = next(e for e in loop.supervisor.events if e.mode == "FAILSAFE")
     assert ev.reason.endswith("wind estimator error: ArithmeticError: a test's broken filter")
     assert any(t == EventMsg.TOPIC and m.reason == ev.reason for t, m in sink.got)  # logged
+
+
+@BOTH_WAYS
+async def test_an_estimator_error_after_the_command_stops_the_motors(direct: bool) -> None:
+    """The tick's own update comes after its command: an error there fails safe as one in
+    the tick would, and the next command is a stop."""
+    loop, imu, escs = make(imu_timeout_s=1.0, direct=direct)
+    loop.sink = sink = _Sink()
+    runner = LiveRunner(loop)
+    run = asyncio.create_task(runner.run(max_duration_s=5.0))
+    await _feed(imu, 5)
+    runner.handle_local("arm", b'{"confirm": true}')
+    runner.handle_local("activate", b"{}")
+    await _feed(imu, 3)
+    assert loop.supervisor.mode is Mode.ACTIVE and escs.sent[-1] != (0.0, 0.0, 0.0, 0.0)
+    spy = _SpyEstimator([], fail_empty=True)
+    spy.reset(loop.wind.wind_B_m_s if loop.wind is not None else (0.0, 0.0, 0.0))
+    loop.wind = spy
+    await _feed(imu, 2)
+    assert loop.supervisor.mode is Mode.FAILSAFE
+    ev = next(e for e in loop.supervisor.events if e.mode == "FAILSAFE")
+    assert ev.reason.endswith("wind estimator error: ArithmeticError: a test's broken filter")
+    assert escs.sent[-1] == (0.0, 0.0, 0.0, 0.0)
+    assert any(t == EventMsg.TOPIC and m.reason == ev.reason for t, m in sink.got)  # logged
+    assert not run.done()
+    runner.request_stop("test")
+    await run
 
 
 @BOTH_WAYS
