@@ -63,6 +63,42 @@ def bench_tick() -> list[Timing]:
     ]
 
 
+def bench_wind_before_command() -> list[str]:
+    """The wind a real-time tick needs before its command (the probes were fused between
+    ticks): the whole no-sample update, its path before, against ``wind_at``, the mean alone
+    (the update follows the command)."""
+    cfg = RigConfig()
+    est = WindEstimator(probe_models(cfg), cfg.estimator)
+    w = (0.5, -0.2, 0.1)
+    est.update(0.0, [ProbeReading(i, 0.0, 30.0) for i in range(4)], w)
+    t = [0.0]
+    dt = 1.0 / 800.0
+
+    def update() -> None:
+        t[0] += dt
+        est.update(t[0], (), w)
+
+    def wind_at() -> None:
+        t[0] += dt  # the filter stays where it was: each call predicts a step further
+        est.wind_at(t[0], w)
+
+    def both() -> None:
+        t[0] += dt
+        est.wind_at(t[0], w)
+        est.update(t[0], (), w)
+
+    old = time_call("wind before the command: update(t, (), w)", update, n=20000)
+    new = time_call("wind before the command: wind_at(t, w)", wind_at, n=20000)
+    est.update(t[0], (), w)
+    total = time_call("  the tick's total: wind_at, then update", both, n=20000)
+    return [
+        old.line(),
+        new.line(),
+        total.line(),
+        f"{'  = before the command, speed-up':<44} {old.median_us / new.median_us:9.2f}x",
+    ]
+
+
 def _memory(cfg: RigConfig) -> RigConfig:
     """The same configuration with the in-memory twins."""
     devices = from_dict({"devices": {r: {"driver": "memory"} for r in ("imu", "probes", "escs")}})
@@ -214,6 +250,7 @@ def bench_rerun_and_report(log: Path) -> list[str]:
 
 def run() -> list[str]:
     lines = [t.line() for t in bench_tick()]
+    lines += bench_wind_before_command()
     lock, log = bench_lockstep(float(os.environ.get("FLOWRIG_BENCH_LOCKSTEP_S", "10")))
     lines += lock
     lines += bench_rerun_and_report(log)
