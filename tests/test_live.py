@@ -211,6 +211,19 @@ async def _run_fed(loop: Loop, imu: QueueImu, n: int) -> LiveRunner:
     return runner
 
 
+async def _started_active(
+    loop: Loop, imu: QueueImu, runner: LiveRunner | None = None
+) -> tuple[LiveRunner, asyncio.Task[Any]]:
+    """A real-time run of ``loop`` (by ``runner``, or a new one) fed five samples, then armed
+    and made ACTIVE; the caller feeds it on and stops it."""
+    runner = runner or LiveRunner(loop)
+    run = asyncio.create_task(runner.run(max_duration_s=5.0))
+    await _feed(imu, 5)
+    runner.handle_local("arm", b'{"confirm": true}')
+    runner.handle_local("activate", b"{}")
+    return runner, run
+
+
 def test_in_lockstep_the_probes_are_polled_before_the_command() -> None:
     loop, imu, order = _ordered(direct=False)
     imu.push()
@@ -311,11 +324,7 @@ async def test_an_estimator_error_after_the_command_stops_the_motors(direct: boo
     the tick would, and the next command is a stop."""
     loop, imu, escs = make(imu_timeout_s=1.0, direct=direct)
     loop.sink = sink = _Sink()
-    runner = LiveRunner(loop)
-    run = asyncio.create_task(runner.run(max_duration_s=5.0))
-    await _feed(imu, 5)
-    runner.handle_local("arm", b'{"confirm": true}')
-    runner.handle_local("activate", b"{}")
+    runner, run = await _started_active(loop, imu)
     await _feed(imu, 3)
     assert loop.supervisor.mode is Mode.ACTIVE and escs.sent[-1] != (0.0, 0.0, 0.0, 0.0)
     spy = _SpyEstimator([], fail_empty=True)
@@ -335,11 +344,7 @@ async def test_an_estimator_error_after_the_command_stops_the_motors(direct: boo
 @BOTH_WAYS
 async def test_imu_silence_stops_the_motors_within_the_timeout(direct: bool) -> None:
     loop, imu, escs = make(direct=direct)
-    runner = LiveRunner(loop)
-    run = asyncio.create_task(runner.run(max_duration_s=5.0))
-    await _feed(imu, 5)
-    runner.handle_local("arm", b'{"confirm": true}')
-    runner.handle_local("activate", b"{}")
+    runner, run = await _started_active(loop, imu)
     await _feed(imu, 10)
     assert loop.supervisor.mode is Mode.ACTIVE  # no false alarm while the samples flow
     n_before = len(escs.sent)
@@ -362,11 +367,7 @@ async def test_imu_silence_stops_the_motors_within_the_timeout(direct: bool) -> 
 @BOTH_WAYS
 async def test_sigterm_estops_and_ends_the_run(direct: bool) -> None:
     loop, imu, escs = make(direct=direct)
-    runner = LiveRunner(loop)
-    run = asyncio.create_task(runner.run(max_duration_s=5.0))
-    await _feed(imu, 5)
-    runner.handle_local("arm", b'{"confirm": true}')
-    runner.handle_local("activate", b"{}")
+    _, run = await _started_active(loop, imu)
     await _feed(imu, 5)
     os.kill(os.getpid(), signal.SIGTERM)
     res = await asyncio.wait_for(run, 2.0)
@@ -393,10 +394,7 @@ async def test_a_signal_while_the_run_ends_is_logged(direct: bool) -> None:
             os.kill(os.getpid(), signal.SIGINT)  # pending: its handler has not run yet
 
     runner.on_tick = end_with_a_signal
-    run = asyncio.create_task(runner.run(max_duration_s=5.0))
-    await _feed(imu, 5)
-    runner.handle_local("arm", b'{"confirm": true}')
-    runner.handle_local("activate", b"{}")
+    runner, run = await _started_active(loop, imu, runner)
     await _feed(imu, 10)
     res = await asyncio.wait_for(run, 2.0)
     assert res.reason == "failsafe" and res.final_mode == "ESTOP"
@@ -410,11 +408,7 @@ async def test_a_signal_while_the_run_ends_is_logged(direct: bool) -> None:
 async def test_a_controller_error_failsafes_on_that_tick_and_the_loop_goes_on(direct: bool) -> None:
     # A loaded machine must not trip the IMU first.
     loop, imu, escs = make(imu_timeout_s=1.0, direct=direct)
-    runner = LiveRunner(loop)
-    run = asyncio.create_task(runner.run(max_duration_s=5.0))
-    await _feed(imu, 5)
-    runner.handle_local("arm", b'{"confirm": true}')
-    runner.handle_local("activate", b"{}")
+    runner, run = await _started_active(loop, imu)
     await _feed(imu, 3)
     assert escs.sent[-1] != (0.0, 0.0, 0.0, 0.0)
 
@@ -432,11 +426,7 @@ async def test_a_controller_error_failsafes_on_that_tick_and_the_loop_goes_on(di
 @BOTH_WAYS
 async def test_an_error_in_the_loop_stops_the_motors_and_is_raised(direct: bool) -> None:
     loop, imu, escs = make(direct=direct)
-    runner = LiveRunner(loop)
-    run = asyncio.create_task(runner.run(max_duration_s=5.0))
-    await _feed(imu, 5)
-    runner.handle_local("arm", b'{"confirm": true}')
-    runner.handle_local("activate", b"{}")
+    _, run = await _started_active(loop, imu)
 
     loop.summary = None  # type: ignore[assignment]  # the next tick fails after the command
     await _feed(imu, 2)
