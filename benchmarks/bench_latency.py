@@ -32,6 +32,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -131,12 +132,17 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
     p50, p99 = _pct(lat, 0.5), _pct(lat, 0.99)
     ticks = _written_ticks(log, ctl, imu_msgs, frame_times)
     floors = _floor_lines(duration_s, busy, priority, p50, ticks)
+    more = []
+    if not isinstance(ticks, str):  # its reads are on CLOCK_MONOTONIC, the windows on the log's
+        offset = int(read_metadata(log)["flowrig"]["log_time_minus_monotonic_ns"])
+        on_log = ((ticks[0] + offset) * 1e-9).tolist()
+        more.append(("written -> command", on_log, _written_to_command(ticks)))
     return (
         f"latency {label} {len(lat):7d} ticks  p50 {p50:7.0f} us  p99 {p99:7.0f} us"
         f"  max {max(lat):8.0f} us  (p99 target {target:.0f} us, ratio {p99 / target:.2f})"
         f"  missed IMU samples {missed}  reads of 2+ frames {bursts}  {end}"
         f"\n    {_stall_line(stalls, gaps, witnesses, ctl[0].log_time_ns * 1e-9)}"
-        f"\n    {_window_line([m.log_time_ns * 1e-9 for m in ctl], lat, witnesses)}"
+        f"\n    {_window_line([m.log_time_ns * 1e-9 for m in ctl], lat, witnesses, more)}"
         f"\n    {_before_can_line(p.stdout, len(imu))}"
         f"\n    {_written_line(ticks, len(ctl), target)}"
         f"\n    {_port_line(ticks, trace, trace_text, why_not, target)}"
@@ -300,32 +306,47 @@ def _before_can_line(stdout: str, frames: int) -> str:
     )
 
 
-def _window_line(t_s: list[float], lat: list[float], w: Witnesses) -> str:
+def _window_line(
+    t_s: list[float],
+    lat: list[float],
+    w: Witnesses,
+    more: Sequence[tuple[str, list[float], list[float]]] = (),
+) -> str:
     """p99 over the windows of the run in which the machine ran on time (no witness woke more
-    than CLEAN_MS late) and over the others: how much of the tail the machine's stalls make."""
+    than CLEAN_MS late) and over the others: how much of the tail the machine's stalls make.
+    ``more``: other figures of the same run (a name, their times on the log's clock in s and
+    their values in us), split by the same windows, whose origin is the first of ``t_s``."""
     if not w.reports or not t_s:
         return "latency by window: no witness ran"
-    windows: dict[int, list[float]] = {}
-    for t, x in zip(t_s, lat, strict=True):
-        windows.setdefault(int((t - t_s[0]) // WINDOW_S), []).append(x)
-    clean: list[float] = []
-    other: list[float] = []
-    n_clean = 0
-    for k, xs in windows.items():
-        a = t_s[0] + k * WINDOW_S
-        worst = w.worst_ms(a, a + WINDOW_S)
-        ok = worst is not None and worst <= CLEAN_MS
-        (clean if ok else other).extend(xs)
-        n_clean += ok
-    n_all = len(windows)
+    t0 = t_s[0]
+
+    def split(ts: list[float], xs: list[float]) -> tuple[list[float], list[float], int, int]:
+        windows: dict[int, list[float]] = {}
+        for t, x in zip(ts, xs, strict=True):
+            windows.setdefault(int((t - t0) // WINDOW_S), []).append(x)
+        clean: list[float] = []
+        other: list[float] = []
+        n_clean = 0
+        for k, v in windows.items():
+            a = t0 + k * WINDOW_S
+            worst = w.worst_ms(a, a + WINDOW_S)
+            ok = worst is not None and worst <= CLEAN_MS
+            (clean if ok else other).extend(v)
+            n_clean += ok
+        return clean, other, n_clean, len(windows)
 
     def p99(xs: list[float]) -> str:
         return f"{_pct(xs, 0.99):.0f} us" if xs else "-"
 
-    return (
+    clean, other, n_clean, n_all = split(t_s, lat)
+    line = (
         f"p99 over the {WINDOW_S:g} s windows in which no witness woke more than {CLEAN_MS:g} ms"
         f" late: {p99(clean)} ({n_clean} of {n_all} windows); over the others: {p99(other)}"
     )
+    for name, ts, xs in more:
+        clean, other, _, _ = split(ts, xs)
+        line += f"; {name}: {p99(clean)} in them, {p99(other)} in the others"
+    return line
 
 
 def _gaps(times_s: list[float], longer_than_s: float) -> list[tuple[float, float]]:

@@ -91,4 +91,11 @@ def test_latency_is_split_by_whether_the_machine_ran_on_time_in_each_window() ->
     line = _window_line(t, lat, w)
     assert "no witness woke more than 1 ms late: 150 us (1 of 2 windows)" in line
     assert "over the others: 5000 us" in line
+    # Another figure of the run split by the same windows: its ticks are a subset, on their
+    # own times (here the first window's last second and the second window's first).
+    t2 = [109.0 + 0.01 * k for k in range(200)]
+    more = [("written -> command", t2, [300.0] * 100 + [7000.0] * 100)]
+    assert _window_line(t, lat, w, more).endswith(
+        "; written -> command: 300 us in them, 7000 us in the others"
+    )
     assert _window_line(t, lat, Witnesses()) == "latency by window: no witness ran"
