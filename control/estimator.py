@@ -36,8 +36,9 @@ from control.so3 import FloatArray
 
 Status = Literal["ok", "degraded", "unavailable"]
 Cov6 = tuple[float, float, float, float, float, float]
-_Mat9 = tuple[float, float, float, float, float, float, float, float, float]
 """A symmetric 3x3 covariance as its upper triangle (p00, p01, p02, p11, p12, p22)."""
+_Mat9 = tuple[float, float, float, float, float, float, float, float, float]
+"""A 3x3 matrix row by row."""
 
 # Smallest eigenvalue of Σ p_i p_iᵀ (p_i: in-plane part of the inlet direction of each live
 # probe) for the in-plane wind to count as observable. Fore/aft/left gives 1; fore/aft only 0.

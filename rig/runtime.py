@@ -483,6 +483,7 @@ class Loop:
         # Wind estimate and the flow-sensing feed-forward (off while probes are degraded).
         # An exception here (a bug, a NaN the math refused) must not leave the motors on the
         # last command: FAILSAFE on this tick, with the error as the reason.
+        #
         # In real time the probes were fused between ticks, and the tick needs only the wind
         # predicted to its sample: the mean now, the covariance and the estimate's record
         # after the command (WindEstimator.wind_at gives the update's wind to the bit).
@@ -504,7 +505,7 @@ class Loop:
             use_ff = (
                 self.params.flow_sensing and ff is not None and status == "ok" and not sup.degraded
             )
-            M_ff = ff.moment(wind_B) if use_ff else (0.0, 0.0, 0.0)  # type: ignore[union-attr]
+            M_ff = ff.moment(wind_B) if use_ff and ff is not None else (0.0, 0.0, 0.0)
 
             out, new_state = control_step_flat(
                 Rf, (wx, wy, wz), self.setpoint, M_ff, self.model, self.params, self.cstate, self.dt
