@@ -130,11 +130,12 @@ def _run(duration_s: float, busy: bool, priority: int) -> str:
     target = 1000.0 if busy else 300.0
     end = "completed" if p.returncode == 0 else f"ended early: {p.stderr.strip().splitlines()[-1]}"
     p50, p99 = _pct(lat, 0.5), _pct(lat, 0.99)
-    ticks = _written_ticks(log, ctl, imu_msgs, frame_times)
+    offset = _clock_offset_ns(log)
+    ticks = _written_ticks(offset, ctl, imu_msgs, frame_times)
     floors = _floor_lines(duration_s, busy, priority, p50, ticks)
     more = []
-    if not isinstance(ticks, str):  # its reads are on CLOCK_MONOTONIC, the windows on the log's
-        offset = int(read_metadata(log)["flowrig"]["log_time_minus_monotonic_ns"])
+    if not isinstance(ticks, str) and offset is not None:
+        # its reads are on CLOCK_MONOTONIC, the windows on the log's clock
         on_log = ((ticks[0] + offset) * 1e-9).tolist()
         more.append(("written -> command", on_log, _written_to_command(ticks)))
     return (
@@ -181,20 +182,27 @@ def _floor_lines(
     return lines
 
 
+def _clock_offset_ns(log: Path) -> int | None:
+    """The log's times minus CLOCK_MONOTONIC (ns), from its metadata; None without it."""
+    try:
+        return int(read_metadata(log)["flowrig"]["log_time_minus_monotonic_ns"])
+    except (KeyError, ValueError):
+        return None
+
+
 def _written_ticks(
-    log: Path, ctl: list[Any], imu: list[Any], frame_times: Path
+    offset: int | None, ctl: list[Any], imu: list[Any], frame_times: Path
 ) -> tuple[Any, Any, Any] | str:
     """For each tick whose frame the VN-100 twin noted writing: the read that completed the
     frame, the twin's write of it to the pty (both ns, CLOCK_MONOTONIC) and the loop's
     latency (us); or why there are none. The twin's write times (FLOWRIG_TWIN_FRAME_TIMES)
-    and the loop's stamps share that clock; the log's metadata gives its times' offset."""
+    and the loop's stamps share that clock; ``offset`` (:func:`_clock_offset_ns`) takes the
+    log's times there."""
     import numpy as np
 
     if not frame_times.exists():
         return "the twin saved no write times"
-    try:
-        offset = int(read_metadata(log)["flowrig"]["log_time_minus_monotonic_ns"])
-    except (KeyError, ValueError):
+    if offset is None:
         return "no clock offset in the log"
     written = dict(np.load(frame_times).tolist())  # TimeStartup ns -> monotonic ns
     device = {m.log_time_ns: m.data["device_time_ns"] for m in imu}
